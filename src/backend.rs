@@ -1,0 +1,53 @@
+//! The one interface both inference backends implement: a batched eval-mode forward.
+
+use crate::config::ModelConfig;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error("input holds {found} values, expected batch {batch} x {nodes} nodes x {input_n} frames = {expected}")]
+    InputShape { found: usize, batch: usize, nodes: usize, input_n: usize, expected: usize },
+    #[error("no GPU adapter available{0}")]
+    NoAdapter(String),
+    #[error("GPU device error: {0}")]
+    Device(String),
+    #[error("GPU device lost: {0}")]
+    DeviceLost(String),
+    #[error("out of GPU memory: {0}")]
+    OutOfMemory(String),
+}
+
+/// Which backend a command should use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendKind {
+    /// A hardware GPU when there is one, else the CPU.
+    Auto,
+    Cpu,
+    Gpu,
+}
+
+pub trait Backend: Send + Sync {
+    /// `cpu` or `gpu`.
+    fn kind(&self) -> &'static str;
+    /// The device that runs the forward (CPU model, GPU adapter name and driver).
+    fn device_name(&self) -> String;
+    fn config(&self) -> &ModelConfig;
+    /// `input` is (batch, nodes, input_n) row-major, oldest frame first; the result is
+    /// (batch, nodes, input_n + output_n): the observed frames reconstructed, then the forecast.
+    fn forward(&self, input: &[f32], batch: usize) -> Result<Vec<f32>, BackendError>;
+}
+
+/// Check that `input` holds a whole batch for this config.
+pub fn check_input(config: &ModelConfig, input: &[f32], batch: usize) -> Result<(), BackendError> {
+    let expected = batch * config.nodes * config.input_n;
+    if input.len() != expected {
+        return Err(BackendError::InputShape {
+            found: input.len(),
+            batch,
+            nodes: config.nodes,
+            input_n: config.input_n,
+            expected,
+        });
+    }
+    Ok(())
+}

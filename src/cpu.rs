@@ -1,0 +1,258 @@
+//! The CPU backend: the reference the GPU path is tested against, and the fallback where no
+//! GPU is. It is built around a few dense products per layer so that it is also fast:
+//!
+//! Activations live node-major, `h[k][b][f]` (nodes, batch, features). Then `X @ W` is one
+//! (nodes * batch, F) x (F, F) product, and the adjacency `A @ S` for the whole batch is one
+//! (nodes, nodes) x (nodes, batch * F) product, with no transposes in between. Each
+//! graph convolution's bias and the following eval-mode BatchNorm fold into one per-element
+//! affine computed at load, applied with tanh (and the residual) in one pass.
+
+use std::sync::Mutex;
+
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use crate::backend::{check_input, Backend, BackendError};
+use crate::config::ModelConfig;
+use crate::weights::ModelWeights;
+
+/// Per-(node, feature) affine: `y = x * scale + shift`.
+struct Affine {
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+}
+
+struct Layer {
+    /// (F, F) row-major, `x @ weight`.
+    weight: Vec<f32>,
+    /// (nodes, nodes) row-major.
+    att: Vec<f32>,
+    /// Bias and BatchNorm folded.
+    affine: Affine,
+}
+
+/// Scratch buffers reused across calls, sized for the largest batch seen so far.
+#[derive(Default)]
+struct Scratch {
+    h: Vec<f32>,
+    s: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+}
+
+pub struct CpuBackend {
+    config: ModelConfig,
+    tim: Vec<(Vec<f32>, Vec<f32>)>,
+    bn0: Affine,
+    /// Two layers per block: gc1 (+bn1, tanh), gc2 (+bn2, tanh, + residual).
+    layers: Vec<Layer>,
+    final_weight: Vec<f32>,
+    final_bias: Vec<f32>,
+    scratch: Mutex<Scratch>,
+    threads: usize,
+}
+
+impl CpuBackend {
+    pub fn new(weights: &ModelWeights) -> Self {
+        let c = weights.config.clone();
+        let eps = c.bn_eps;
+        let bn0 = {
+            let (scale, shift) = weights.bn1.folded_affine(eps, None);
+            Affine { scale, shift }
+        };
+        let mut layers = Vec::with_capacity(2 * c.blocks);
+        for b in &weights.blocks {
+            for (gc, bn) in [(&b.gc1, &b.bn1), (&b.gc2, &b.bn2)] {
+                let (scale, shift) = bn.folded_affine(eps, Some(&gc.bias));
+                layers.push(Layer { weight: gc.weight.clone(), att: gc.att.clone(), affine: Affine { scale, shift } });
+            }
+        }
+        CpuBackend {
+            tim: weights.tim.iter().map(|t| (t.weight.clone(), t.bias.clone())).collect(),
+            bn0,
+            layers,
+            final_weight: weights.final_weight.clone(),
+            final_bias: weights.final_bias.clone(),
+            scratch: Mutex::new(Scratch::default()),
+            threads: rayon::current_num_threads(),
+            config: c,
+        }
+    }
+
+    /// TIM features of one node's observed trajectory into `out` (length F).
+    fn tim_features(&self, seq: &[f32], out: &mut [f32]) {
+        let c = &self.config;
+        let n = seq.len();
+        out[..c.raw_frames].copy_from_slice(&seq[n - c.raw_frames..]);
+        let mut o = c.raw_frames;
+        for (bank, (w, bias)) in c.banks.iter().zip(&self.tim) {
+            let window = &seq[n - bank.observed_frames..];
+            for f in 0..bank.filters {
+                let taps = &w[f * bank.kernel_size..(f + 1) * bank.kernel_size];
+                for t in 0..bank.positions() {
+                    let acc: f32 = taps.iter().zip(&window[t..]).map(|(a, b)| a * b).sum();
+                    out[o] = bias[f] + acc;
+                    o += 1;
+                }
+            }
+        }
+    }
+
+    fn parallelism(&self, m: usize, n: usize, k: usize) -> Parallelism {
+        // Below this size thread hand-off costs more than it saves.
+        if self.threads > 1 && m * n * k >= 1 << 18 {
+            Parallelism::Rayon(self.threads)
+        } else {
+            Parallelism::None
+        }
+    }
+
+    /// `dst (m, n) = lhs (m, k) @ rhs (k, n)`, all row-major unless strides say otherwise.
+    #[allow(clippy::too_many_arguments)]
+    fn matmul(&self, m: usize, n: usize, k: usize, dst: &mut [f32], lhs: &[f32], rhs: &[f32], rhs_cs: isize, rhs_rs: isize) {
+        assert!(dst.len() >= m * n && lhs.len() >= m * k);
+        assert!(rhs.len() as isize > (n as isize - 1) * rhs_cs + (k as isize - 1) * rhs_rs);
+        // SAFETY: the asserts above keep every index gemm touches inside the three slices.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                lhs.as_ptr(),
+                1,
+                k as isize,
+                rhs.as_ptr(),
+                rhs_cs,
+                rhs_rs,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                self.parallelism(m, n, k),
+            )
+        }
+    }
+
+    fn forward_into(&self, input: &[f32], batch: usize, sc: &mut Scratch) -> Vec<f32> {
+        let c = &self.config;
+        let (k, f, t, n_in) = (c.nodes, c.features(), c.seq_len(), c.input_n);
+        let rows = k * batch;
+        for buf in [&mut sc.h, &mut sc.s, &mut sc.y] {
+            if buf.len() < rows * f {
+                buf.resize(rows * f, 0.0);
+            }
+        }
+        if sc.z.len() < rows * t {
+            sc.z.resize(rows * t, 0.0);
+        }
+        let (h, s, y, z) = (&mut sc.h[..rows * f], &mut sc.s[..rows * f], &mut sc.y[..rows * f], &mut sc.z[..rows * t]);
+
+        // TIM, then the first BatchNorm + tanh. Row r = node * batch + b.
+        h.par_chunks_mut(f).enumerate().for_each(|(r, out)| {
+            let (node, b) = (r / batch, r % batch);
+            let seq = &input[(b * k + node) * n_in..(b * k + node + 1) * n_in];
+            self.tim_features(seq, out);
+            let off = node * f;
+            apply_affine_tanh(out, &self.bn0.scale[off..off + f], &self.bn0.shift[off..off + f]);
+        });
+
+        for (i, layer) in self.layers.iter().enumerate() {
+            // Even layers (gc1) read the block input `h` and write `y`; odd layers (gc2) read
+            // `y` and add their output to `h`, which is the residual.
+            let second = i % 2 == 1;
+            let src: &[f32] = if second { y } else { h };
+            self.matmul(rows, f, f, s, src, &layer.weight, 1, f as isize);
+            // y = A @ s, with s viewed as (nodes, batch * F).
+            self.matmul(k, batch * f, k, y, &layer.att, s, 1, (batch * f) as isize);
+            let affine = &layer.affine;
+            let per_node = batch * f;
+            if second {
+                h.par_chunks_mut(per_node).zip(y.par_chunks(per_node)).enumerate().for_each(|(node, (hn, yn))| {
+                    let (a, b) = (&affine.scale[node * f..(node + 1) * f], &affine.shift[node * f..(node + 1) * f]);
+                    for (hr, yr) in hn.chunks_mut(f).zip(yn.chunks(f)) {
+                        for ((hv, yv), (a, b)) in hr.iter_mut().zip(yr).zip(a.iter().zip(b)) {
+                            *hv += fast_tanh(yv * a + b);
+                        }
+                    }
+                });
+            } else {
+                y.par_chunks_mut(per_node).enumerate().for_each(|(node, yn)| {
+                    let (a, b) = (&affine.scale[node * f..(node + 1) * f], &affine.shift[node * f..(node + 1) * f]);
+                    for yr in yn.chunks_mut(f) {
+                        apply_affine_tanh(yr, a, b);
+                    }
+                });
+            }
+        }
+
+        // z = h @ final.weight^T: (rows, F) x (F, T).
+        self.matmul(rows, t, f, z, h, &self.final_weight, f as isize, 1);
+        let mut out = vec![0.0f32; batch * k * t];
+        out.par_chunks_mut(k * t).enumerate().for_each(|(b, seq_out)| {
+            for node in 0..k {
+                let last = input[(b * k + node) * n_in + n_in - 1];
+                let zr = &z[(node * batch + b) * t..(node * batch + b + 1) * t];
+                for (j, o) in seq_out[node * t..(node + 1) * t].iter_mut().enumerate() {
+                    *o = zr[j] + self.final_bias[j] + last;
+                }
+            }
+        });
+        out
+    }
+}
+
+/// `x = tanh(x * scale + shift)`, element by element.
+#[inline]
+fn apply_affine_tanh(x: &mut [f32], scale: &[f32], shift: &[f32]) {
+    x.iter_mut().zip(scale).zip(shift).for_each(|((v, a), b)| *v = fast_tanh(*v * a + b));
+}
+
+/// tanh as a 13/6 rational polynomial (the form Eigen uses for float), clamped where tanh
+/// is within an ulp of 1. Accurate to a few float ulps and branch-free, so loops vectorise.
+#[inline(always)]
+pub fn fast_tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = -2.760_768_5e-16_f32;
+    p = p * x2 + 2.000_188e-13;
+    p = p * x2 + -8.604_672e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    p *= x;
+    let mut q = 1.198_258_4e-6_f32;
+    q = q * x2 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525e-3;
+    p / q
+}
+
+impl Backend for CpuBackend {
+    fn kind(&self) -> &'static str {
+        "cpu"
+    }
+    fn device_name(&self) -> String {
+        format!("CPU ({} threads)", self.threads)
+    }
+    fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+    fn forward(&self, input: &[f32], batch: usize) -> Result<Vec<f32>, BackendError> {
+        check_input(&self.config, input, batch)?;
+        if batch == 0 {
+            return Ok(Vec::new());
+        }
+        match self.scratch.try_lock() {
+            Ok(mut sc) => Ok(self.forward_into(input, batch, &mut sc)),
+            // Another caller holds the shared scratch: use a private one rather than wait.
+            Err(_) => Ok(self.forward_into(input, batch, &mut Scratch::default())),
+        }
+    }
+}

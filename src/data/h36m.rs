@@ -1,0 +1,301 @@
+//! Reading a Human3.6M directory (`S{n}/{action}_{subaction}.txt[.gz]`, 99 comma-separated
+//! values a line at 50 Hz) into joint-position sequences at 25 fps, and the windows cut from
+//! them for training and evaluation.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use super::fk::forward_kinematics;
+use super::skeleton::{EXPMAP_VALUES, FULL_DIM, PREDICTED_JOINTS};
+
+/// The 15 actions in the reference order.
+pub const ACTIONS: [&str; 15] = [
+    "walking",
+    "eating",
+    "smoking",
+    "discussion",
+    "directions",
+    "greeting",
+    "phoning",
+    "posing",
+    "purchases",
+    "sitting",
+    "sittingdown",
+    "takingphoto",
+    "waiting",
+    "walkingdog",
+    "walkingtogether",
+];
+
+pub const TRAIN_SUBJECTS: [u8; 5] = [1, 6, 7, 8, 9];
+pub const VALIDATION_SUBJECTS: [u8; 1] = [11];
+pub const TEST_SUBJECT: u8 = 5;
+
+/// The files hold 50 Hz; the models run at 25 fps.
+pub const SAMPLE_RATE: usize = 2;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("cannot read {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{path}, line {line}: {why}")]
+    Parse { path: String, line: usize, why: String },
+    #[error("data directory {0} does not exist")]
+    NoDirectory(String),
+    #[error("unknown action `{0}`; known: {known}", known = ACTIONS.join(", "))]
+    UnknownAction(String),
+}
+
+/// One recording as joint positions: `frames` x 96 (32 joints x xyz, mm), 25 fps.
+#[derive(Clone, Debug)]
+pub struct Sequence {
+    pub subject: u8,
+    pub action: String,
+    pub subaction: u8,
+    pub frames: usize,
+    pub xyz: Vec<f32>,
+}
+
+impl Sequence {
+    pub fn frame(&self, i: usize) -> &[f32] {
+        &self.xyz[i * FULL_DIM..(i + 1) * FULL_DIM]
+    }
+
+    /// The 66 predicted coordinates of frame `i`.
+    pub fn model_frame(&self, i: usize, out: &mut [f32]) {
+        let full = self.frame(i);
+        for (n, &j) in PREDICTED_JOINTS.iter().enumerate() {
+            out[3 * n..3 * n + 3].copy_from_slice(&full[3 * j..3 * j + 3]);
+        }
+    }
+}
+
+/// Parse the text of one exponential-map file: every line, 99 values.
+pub fn parse_expmap(text: &str, path: &str) -> Result<Vec<[f32; EXPMAP_VALUES]>, DataError> {
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let mut frame = [0f32; EXPMAP_VALUES];
+        let mut count = 0;
+        for field in line.split(',') {
+            if count == EXPMAP_VALUES {
+                count += 1;
+                break;
+            }
+            frame[count] = field.trim().parse::<f32>().map_err(|e| DataError::Parse {
+                path: path.into(),
+                line: n + 1,
+                why: format!("`{field}`: {e}"),
+            })?;
+            count += 1;
+        }
+        if count != EXPMAP_VALUES {
+            return Err(DataError::Parse {
+                path: path.into(),
+                line: n + 1,
+                why: format!("expected {EXPMAP_VALUES} values, found {}", line.split(',').count()),
+            });
+        }
+        out.push(frame);
+    }
+    Ok(out)
+}
+
+/// Frames at 25 fps with global translation and rotation removed, to joint positions.
+pub fn expmap_to_xyz(frames: &[[f32; EXPMAP_VALUES]]) -> Vec<f32> {
+    let mut xyz = Vec::with_capacity(frames.len().div_ceil(SAMPLE_RATE) * FULL_DIM);
+    for frame in frames.iter().step_by(SAMPLE_RATE) {
+        let mut f64frame = [0f64; EXPMAP_VALUES];
+        for (d, s) in f64frame.iter_mut().zip(frame).skip(6) {
+            *d = *s as f64;
+        }
+        xyz.extend(forward_kinematics(&f64frame).iter().map(|v| *v as f32));
+    }
+    xyz
+}
+
+/// The file of one recording, `.txt` or `.txt.gz`, if either exists.
+pub fn sequence_path(dir: &Path, subject: u8, action: &str, subaction: u8) -> Option<PathBuf> {
+    let base = dir.join(format!("S{subject}")).join(format!("{action}_{subaction}.txt"));
+    let gz = base.with_extension("txt.gz");
+    [base, gz].into_iter().find(|p| p.is_file())
+}
+
+fn read_text(path: &Path) -> Result<String, DataError> {
+    let io = |source| DataError::Io { path: path.display().to_string(), source };
+    let bytes = std::fs::read(path).map_err(io)?;
+    if path.extension().is_some_and(|e| e == "gz") {
+        let mut text = String::new();
+        flate2::read::GzDecoder::new(&bytes[..]).read_to_string(&mut text).map_err(io)?;
+        Ok(text)
+    } else {
+        String::from_utf8(bytes).map_err(|e| io(std::io::Error::new(std::io::ErrorKind::InvalidData, e)))
+    }
+}
+
+/// Load one recording; `Ok(None)` when the file is absent.
+pub fn load_sequence(dir: &Path, subject: u8, action: &str, subaction: u8) -> Result<Option<Sequence>, DataError> {
+    let Some(path) = sequence_path(dir, subject, action, subaction) else {
+        return Ok(None);
+    };
+    let text = read_text(&path)?;
+    let frames = parse_expmap(&text, &path.display().to_string())?;
+    let xyz = expmap_to_xyz(&frames);
+    Ok(Some(Sequence { subject, action: action.to_string(), subaction, frames: xyz.len() / FULL_DIM, xyz }))
+}
+
+/// A set of recordings and the windows of `seq_len` frames cut from them.
+#[derive(Clone, Debug, Default)]
+pub struct Dataset {
+    pub sequences: Vec<Sequence>,
+    /// (sequence index, first frame) of each window.
+    pub windows: Vec<(usize, usize)>,
+    pub seq_len: usize,
+    /// Recordings that were asked for but are not in the directory, as `S7/discussion_1`.
+    pub missing: Vec<String>,
+}
+
+impl Dataset {
+    /// Every window of `seq_len` consecutive frames of every recording of these subjects and
+    /// actions, both subactions: the training (S1, S6-S9) and validation (S11) sets, and
+    /// the `all` test protocol on S5.
+    pub fn all_windows(dir: &Path, subjects: &[u8], actions: &[&str], seq_len: usize) -> Result<Self, DataError> {
+        if !dir.is_dir() {
+            return Err(DataError::NoDirectory(dir.display().to_string()));
+        }
+        let wanted: Vec<(u8, &str, u8)> = subjects
+            .iter()
+            .flat_map(|&s| actions.iter().flat_map(move |&a| [1u8, 2].map(|sub| (s, a, sub))))
+            .collect();
+        let loaded: Vec<Result<Option<Sequence>, DataError>> =
+            wanted.par_iter().map(|&(s, a, sub)| load_sequence(dir, s, a, sub)).collect();
+        let mut ds = Dataset { seq_len, ..Default::default() };
+        for ((s, a, sub), seq) in wanted.into_iter().zip(loaded) {
+            match seq? {
+                Some(seq) => {
+                    let idx = ds.sequences.len();
+                    if seq.frames >= seq_len {
+                        ds.windows.extend((0..=seq.frames - seq_len).map(|start| (idx, start)));
+                    }
+                    ds.sequences.push(seq);
+                }
+                None => {
+                    tracing::warn!("skipping S{s}/{a}_{sub}: not in {}", dir.display());
+                    ds.missing.push(format!("S{s}/{a}_{sub}"));
+                }
+            }
+        }
+        Ok(ds)
+    }
+
+    pub fn len(&self) -> usize {
+        self.windows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.windows.is_empty()
+    }
+
+    /// Window `i` in the model's layout: (nodes, seq_len), each row one coordinate's trajectory.
+    pub fn model_window(&self, i: usize, out: &mut [f32]) {
+        let (seq, start) = self.windows[i];
+        let seq = &self.sequences[seq];
+        let nodes = PREDICTED_JOINTS.len() * 3;
+        let mut frame = vec![0f32; nodes];
+        for t in 0..self.seq_len {
+            seq.model_frame(start + t, &mut frame);
+            for (n, v) in frame.iter().enumerate() {
+                out[n * self.seq_len + t] = *v;
+            }
+        }
+    }
+
+    /// Window `i` as full poses: (seq_len, 96).
+    pub fn full_window(&self, i: usize) -> &[f32] {
+        let (seq, start) = self.windows[i];
+        &self.sequences[seq].xyz[start * FULL_DIM..(start + self.seq_len) * FULL_DIM]
+    }
+}
+
+/// Resolve an action name (or `all`).
+pub fn parse_actions(spec: &str) -> Result<Vec<&'static str>, DataError> {
+    if spec == "all" {
+        return Ok(ACTIONS.to_vec());
+    }
+    spec.split(',')
+        .map(|a| ACTIONS.iter().copied().find(|k| *k == a.trim()).ok_or_else(|| DataError::UnknownAction(a.into())))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line(v: f32) -> String {
+        (0..EXPMAP_VALUES).map(|i| if i < 6 { "5.0".to_string() } else { format!("{v}") }).collect::<Vec<_>>().join(",")
+    }
+
+    #[test]
+    fn parses_and_rejects_lines() {
+        let text = format!("{}\n{}\n", line(0.1), line(0.2));
+        let frames = parse_expmap(&text, "x").unwrap();
+        assert_eq!(frames.len(), 2);
+        assert_eq!(frames[1][50], 0.2);
+        let err = parse_expmap("1,2,3\n", "f.txt").unwrap_err().to_string();
+        assert!(err.contains("f.txt, line 1") && err.contains("expected 99"), "{err}");
+        let bad = line(0.1).replacen("0.1", "abc", 1);
+        let err = parse_expmap(&bad, "f.txt").unwrap_err().to_string();
+        assert!(err.contains("`abc`"), "{err}");
+        let long = format!("{},1.0", line(0.1));
+        assert!(parse_expmap(&long, "f").is_err());
+    }
+
+    #[test]
+    fn keeps_every_second_frame_and_zeroes_global_motion() {
+        let frames: Vec<[f32; EXPMAP_VALUES]> = (0..5).map(|i| [i as f32 * 0.01; EXPMAP_VALUES]).collect();
+        let xyz = expmap_to_xyz(&frames);
+        assert_eq!(xyz.len(), 3 * FULL_DIM);
+        // The root stays at the origin whatever the file's root position and rotation.
+        assert!(xyz[..3].iter().all(|v| *v == 0.0));
+        // Frame 1 of the output is input frame 2.
+        let mut f2 = [0f64; EXPMAP_VALUES];
+        f2.iter_mut().skip(6).for_each(|v| *v = 0.02f32 as f64);
+        let want = forward_kinematics(&f2);
+        assert!((xyz[FULL_DIM + 40] - want[40] as f32).abs() < 1e-4);
+    }
+
+    #[test]
+    fn windows_skip_missing_files_and_read_gz() {
+        let dir = tempfile::tempdir().unwrap();
+        let s1 = dir.path().join("S1");
+        std::fs::create_dir(&s1).unwrap();
+        let text: String = (0..30).map(|i| line(i as f32 * 0.01) + "\n").collect();
+        std::fs::write(s1.join("walking_1.txt"), &text).unwrap();
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+        std::io::Write::write_all(&mut gz, text.as_bytes()).unwrap();
+        std::fs::write(s1.join("walking_2.txt.gz"), gz.finish().unwrap()).unwrap();
+        let ds = Dataset::all_windows(dir.path(), &[1], &["walking", "eating"], 10).unwrap();
+        assert_eq!(ds.sequences.len(), 2);
+        assert_eq!(ds.missing, vec!["S1/eating_1", "S1/eating_2"]);
+        // 30 lines -> 15 frames -> 6 windows of 10 per recording.
+        assert_eq!(ds.len(), 12);
+        assert_eq!(ds.sequences[0].xyz, ds.sequences[1].xyz);
+        let mut w = vec![0f32; 66 * 10];
+        ds.model_window(11, &mut w);
+        // Node 0 is joint 2's x; frame t of the window is sequence frame 5 + t.
+        assert_eq!(w[3], ds.sequences[1].frame(8)[6]);
+        assert!(Dataset::all_windows(&dir.path().join("nope"), &[1], &["walking"], 10).is_err());
+    }
+
+    #[test]
+    fn action_names() {
+        assert_eq!(parse_actions("all").unwrap().len(), 15);
+        assert_eq!(parse_actions("walking,eating").unwrap(), vec!["walking", "eating"]);
+        assert!(parse_actions("flying").is_err());
+    }
+}

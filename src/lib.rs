@@ -1,0 +1,21 @@
+//! posecast: human motion forecasting with TIM-GCN (Lebailly et al., ACCV 2020).
+//!
+//! - [`data`]: Human3.6M files, forward kinematics, training windows and test protocols.
+//! - [`config`], [`weights`]: the model's shapes and its safetensors weights.
+//! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference.
+//! - [`forecast`]: the request/response shared by `posecast predict` and the server.
+//! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity.
+
+pub mod backend;
+pub mod baseline;
+pub mod config;
+pub mod cpu;
+pub mod data;
+pub mod eval;
+pub mod forecast;
+pub mod weights;
+
+pub use backend::{Backend, BackendError, BackendKind};
+pub use config::ModelConfig;
+pub use cpu::CpuBackend;
+pub use weights::ModelWeights;

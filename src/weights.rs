@@ -1,0 +1,414 @@
+//! TIM-GCN weights in safetensors, with the reference PyTorch `state_dict` names and shapes,
+//! so a checkpoint saved by the authors' code loads as is and ours loads into theirs.
+//!
+//! Loading infers and validates the [`ModelConfig`] (from `__metadata__` where present, from
+//! the tensor shapes otherwise) and checks every tensor: present, float32, the right shape,
+//! finite. Any problem is a [`WeightError`] naming the tensor, never a panic.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::SafeTensors;
+
+use crate::config::{ConfigError, ModelConfig, TimBank, PAPER_BANKS};
+
+/// BatchNorm1d parameters over the flattened (node, feature) vector.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BatchNorm {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub running_mean: Vec<f32>,
+    pub running_var: Vec<f32>,
+}
+
+impl BatchNorm {
+    /// Eval-mode BatchNorm as `y = x * scale + shift`, with a bias `pre_bias[f]` added to the
+    /// input first (the graph convolution's bias), folded in once at load.
+    pub fn folded_affine(&self, eps: f32, pre_bias: Option<&[f32]>) -> (Vec<f32>, Vec<f32>) {
+        let n = self.weight.len();
+        let mut scale = Vec::with_capacity(n);
+        let mut shift = Vec::with_capacity(n);
+        for i in 0..n {
+            let s = self.weight[i] / (self.running_var[i] + eps).sqrt();
+            let b = pre_bias.map_or(0.0, |p| p[i % p.len()]);
+            scale.push(s);
+            shift.push((b - self.running_mean[i]) * s + self.bias[i]);
+        }
+        (scale, shift)
+    }
+}
+
+/// A graph convolution `att @ (x @ weight) + bias`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GraphConv {
+    /// (features_in, features_out), row-major, not transposed.
+    pub weight: Vec<f32>,
+    /// Learned adjacency (nodes, nodes), row-major.
+    pub att: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct GcBlock {
+    pub gc1: GraphConv,
+    pub bn1: BatchNorm,
+    pub gc2: GraphConv,
+    pub bn2: BatchNorm,
+}
+
+/// One TIM convolution bank: weight (filters, 1, kernel) flattened, bias (filters).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConvBank {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelWeights {
+    pub config: ModelConfig,
+    pub tim: Vec<ConvBank>,
+    pub bn1: BatchNorm,
+    pub blocks: Vec<GcBlock>,
+    /// (seq_len, features), row-major, as `nn.Linear` stores it.
+    pub final_weight: Vec<f32>,
+    pub final_bias: Vec<f32>,
+    /// `__metadata__` as read (or to be written).
+    pub metadata: BTreeMap<String, String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum WeightError {
+    #[error("cannot read weight file {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("not a valid safetensors file: {0}")]
+    Format(String),
+    #[error("tensor `{0}` is missing")]
+    Missing(String),
+    #[error("tensor `{name}` has dtype {found}, expected F32")]
+    Dtype { name: String, found: String },
+    #[error("tensor `{name}` has shape {found:?}, expected {expected:?}")]
+    Shape { name: String, found: Vec<usize>, expected: Vec<usize> },
+    #[error("tensor `{name}` holds a non-finite value (NaN or infinity) at index {index}")]
+    NonFinite { name: String, index: usize },
+    #[error("unexpected tensor `{0}`: not part of a TIM-GCN state_dict")]
+    Unexpected(String),
+    #[error("metadata `{key}` = {value:?} is not valid: {why}")]
+    Metadata { key: String, value: String, why: String },
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
+
+pub fn conv_weight_name(i: usize) -> String {
+    format!("temporal_inception_mod.convolutions.{i}.conv.weight")
+}
+pub fn conv_bias_name(i: usize) -> String {
+    format!("temporal_inception_mod.convolutions.{i}.conv.bias")
+}
+
+const BN_PARTS: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
+
+/// Every tensor name and shape a model of this config has, in a stable order (excluding
+/// `num_batches_tracked`, which carries no weights).
+pub fn expected_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>)> {
+    let (k, f, t) = (c.nodes, c.features(), c.seq_len());
+    let mut out = Vec::new();
+    for (i, b) in c.banks.iter().enumerate() {
+        out.push((conv_weight_name(i), vec![b.filters, 1, b.kernel_size]));
+        out.push((conv_bias_name(i), vec![b.filters]));
+    }
+    for part in BN_PARTS {
+        out.push((format!("bn1.{part}"), vec![k * f]));
+    }
+    for i in 0..c.blocks {
+        for gc in ["gc1", "gc2"] {
+            out.push((format!("gcbs.{i}.{gc}.weight"), vec![f, f]));
+            out.push((format!("gcbs.{i}.{gc}.att"), vec![k, k]));
+            out.push((format!("gcbs.{i}.{gc}.bias"), vec![f]));
+        }
+        for bn in ["bn1", "bn2"] {
+            for part in BN_PARTS {
+                out.push((format!("gcbs.{i}.{bn}.{part}"), vec![k * f]));
+            }
+        }
+    }
+    out.push(("final.weight".into(), vec![t, f]));
+    out.push(("final.bias".into(), vec![t]));
+    out
+}
+
+/// Names of the BatchNorm layers (for `num_batches_tracked`).
+pub fn batchnorm_names(c: &ModelConfig) -> Vec<String> {
+    let mut v = vec!["bn1".to_string()];
+    for i in 0..c.blocks {
+        v.push(format!("gcbs.{i}.bn1"));
+        v.push(format!("gcbs.{i}.bn2"));
+    }
+    v
+}
+
+fn shape_of(st: &SafeTensors, name: &str) -> Result<Vec<usize>, WeightError> {
+    st.tensor(name).map(|t| t.shape().to_vec()).map_err(|_| WeightError::Missing(name.to_string()))
+}
+
+fn meta_usize(meta: &BTreeMap<String, String>, key: &str) -> Result<Option<usize>, WeightError> {
+    match meta.get(key) {
+        None => Ok(None),
+        Some(v) => v.trim().parse::<usize>().map(Some).map_err(|e| WeightError::Metadata {
+            key: key.into(),
+            value: v.clone(),
+            why: e.to_string(),
+        }),
+    }
+}
+
+/// Work out the config from `__metadata__` and the tensor shapes.
+fn infer_config(st: &SafeTensors, meta: &BTreeMap<String, String>) -> Result<ModelConfig, WeightError> {
+    let names: Vec<String> = st.names().into_iter().map(str::to_string).collect();
+    let bank_count = (0..).take_while(|i| names.contains(&conv_weight_name(*i))).count();
+    if bank_count == 0 {
+        return Err(WeightError::Missing(conv_weight_name(0)));
+    }
+    let mut shapes = Vec::new();
+    for i in 0..bank_count {
+        let s = shape_of(st, &conv_weight_name(i))?;
+        if s.len() != 3 || s[1] != 1 {
+            return Err(WeightError::Shape { name: conv_weight_name(i), found: s, expected: vec![0, 1, 0] });
+        }
+        shapes.push((s[0], s[2]));
+    }
+    // Which frames each bank reads is not in the shapes: metadata says, or it is the paper's.
+    let observed: Vec<usize> = match meta.get("tim_observed_frames") {
+        Some(v) => v
+            .split(',')
+            .map(|x| x.trim().parse::<usize>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| WeightError::Metadata { key: "tim_observed_frames".into(), value: v.clone(), why: e.to_string() })?,
+        None if bank_count == PAPER_BANKS.len() => PAPER_BANKS.iter().map(|b| b.0).collect(),
+        None => {
+            return Err(WeightError::Metadata {
+                key: "tim_observed_frames".into(),
+                value: String::new(),
+                why: format!("required for a TIM with {bank_count} banks (the paper's has 5)"),
+            })
+        }
+    };
+    if observed.len() != bank_count {
+        return Err(WeightError::Metadata {
+            key: "tim_observed_frames".into(),
+            value: meta.get("tim_observed_frames").cloned().unwrap_or_default(),
+            why: format!("{} entries for {bank_count} convolution banks", observed.len()),
+        });
+    }
+    let banks: Vec<TimBank> = shapes
+        .iter()
+        .zip(&observed)
+        .map(|(&(filters, kernel_size), &observed_frames)| TimBank { observed_frames, filters, kernel_size })
+        .collect();
+    let raw_frames = meta_usize(meta, "tim_raw_frames")?.unwrap_or(10);
+    let final_shape = shape_of(st, "final.weight")?;
+    if final_shape.len() != 2 {
+        return Err(WeightError::Shape { name: "final.weight".into(), found: final_shape, expected: vec![0, 0] });
+    }
+    let seq_len = final_shape[0];
+    let max_observed = observed.iter().copied().max().unwrap_or(0).max(raw_frames);
+    let input_n = meta_usize(meta, "input_n")?.unwrap_or(max_observed);
+    let output_n = match meta_usize(meta, "output_n")? {
+        Some(o) => o,
+        None => seq_len.checked_sub(input_n).filter(|o| *o > 0).ok_or_else(|| WeightError::Shape {
+            name: "final.weight".into(),
+            found: final_shape.clone(),
+            expected: vec![input_n + 1, final_shape[1]],
+        })?,
+    };
+    let att = shape_of(st, "gcbs.0.gc1.att")?;
+    let nodes = *att.first().ok_or_else(|| WeightError::Shape {
+        name: "gcbs.0.gc1.att".into(),
+        found: att.clone(),
+        expected: vec![66, 66],
+    })?;
+    let blocks = (0..).take_while(|i| names.contains(&format!("gcbs.{i}.gc1.weight"))).count();
+    let fps = meta_usize(meta, "fps")?.unwrap_or(25) as u32;
+    let name = meta.get("name").cloned().unwrap_or_else(|| format!("tim-{input_n}-{output_n}"));
+    let config = ModelConfig { name, input_n, output_n, nodes, raw_frames, banks, blocks, fps, bn_eps: 1e-5 };
+    config.validate()?;
+    Ok(config)
+}
+
+fn read_f32(st: &SafeTensors, name: &str, expected: &[usize]) -> Result<Vec<f32>, WeightError> {
+    let t: TensorView = st.tensor(name).map_err(|_| WeightError::Missing(name.to_string()))?;
+    if t.dtype() != Dtype::F32 {
+        return Err(WeightError::Dtype { name: name.into(), found: format!("{:?}", t.dtype()) });
+    }
+    if t.shape() != expected {
+        return Err(WeightError::Shape { name: name.into(), found: t.shape().to_vec(), expected: expected.to_vec() });
+    }
+    let values: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+        return Err(WeightError::NonFinite { name: name.into(), index });
+    }
+    Ok(values)
+}
+
+impl ModelWeights {
+    pub fn load(path: &Path) -> Result<Self, WeightError> {
+        let bytes = std::fs::read(path).map_err(|source| WeightError::Io { path: path.display().to_string(), source })?;
+        Self::from_bytes(&bytes)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, WeightError> {
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
+        let metadata: BTreeMap<String, String> =
+            header.metadata().clone().map(|m: HashMap<String, String>| m.into_iter().collect()).unwrap_or_default();
+        let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
+        let config = infer_config(&st, &metadata)?;
+        let expected = expected_tensors(&config);
+        let known: std::collections::HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
+        for name in st.names() {
+            if !known.contains(name) && !name.ends_with(".num_batches_tracked") {
+                return Err(WeightError::Unexpected(name.to_string()));
+            }
+        }
+        let mut tensors: HashMap<String, Vec<f32>> = HashMap::new();
+        for (name, shape) in &expected {
+            tensors.insert(name.clone(), read_f32(&st, name, shape)?);
+        }
+        let mut take = |n: &str| tensors.remove(n).unwrap_or_default();
+        let bn = |take: &mut dyn FnMut(&str) -> Vec<f32>, p: &str| BatchNorm {
+            weight: take(&format!("{p}.weight")),
+            bias: take(&format!("{p}.bias")),
+            running_mean: take(&format!("{p}.running_mean")),
+            running_var: take(&format!("{p}.running_var")),
+        };
+        let gc = |take: &mut dyn FnMut(&str) -> Vec<f32>, p: &str| GraphConv {
+            weight: take(&format!("{p}.weight")),
+            att: take(&format!("{p}.att")),
+            bias: take(&format!("{p}.bias")),
+        };
+        let tim = (0..config.banks.len())
+            .map(|i| ConvBank { weight: take(&conv_weight_name(i)), bias: take(&conv_bias_name(i)) })
+            .collect();
+        let bn1 = bn(&mut take, "bn1");
+        let blocks = (0..config.blocks)
+            .map(|i| GcBlock {
+                gc1: gc(&mut take, &format!("gcbs.{i}.gc1")),
+                bn1: bn(&mut take, &format!("gcbs.{i}.bn1")),
+                gc2: gc(&mut take, &format!("gcbs.{i}.gc2")),
+                bn2: bn(&mut take, &format!("gcbs.{i}.bn2")),
+            })
+            .collect();
+        let final_weight = take("final.weight");
+        let final_bias = take("final.bias");
+        Ok(ModelWeights { config, tim, bn1, blocks, final_weight, final_bias, metadata })
+    }
+
+    /// All tensors by reference name, in [`expected_tensors`] order.
+    pub fn named_tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
+        let mut values: Vec<&[f32]> = Vec::new();
+        for b in &self.tim {
+            values.push(&b.weight);
+            values.push(&b.bias);
+        }
+        fn push_bn<'a>(v: &mut Vec<&'a [f32]>, b: &'a BatchNorm) {
+            v.extend([b.weight.as_slice(), &b.bias, &b.running_mean, &b.running_var]);
+        }
+        push_bn(&mut values, &self.bn1);
+        for blk in &self.blocks {
+            for g in [&blk.gc1, &blk.gc2] {
+                values.extend([g.weight.as_slice(), &g.att, &g.bias]);
+            }
+            push_bn(&mut values, &blk.bn1);
+            push_bn(&mut values, &blk.bn2);
+        }
+        values.push(&self.final_weight);
+        values.push(&self.final_bias);
+        expected_tensors(&self.config).into_iter().zip(values).map(|((n, s), v)| (n, s, v)).collect()
+    }
+
+    /// Metadata written on export: the config, so the file alone describes the model.
+    pub fn config_metadata(&self) -> BTreeMap<String, String> {
+        let c = &self.config;
+        let mut m = self.metadata.clone();
+        m.insert("name".into(), c.name.clone());
+        m.insert("input_n".into(), c.input_n.to_string());
+        m.insert("output_n".into(), c.output_n.to_string());
+        m.insert("fps".into(), c.fps.to_string());
+        m.insert("tim_raw_frames".into(), c.raw_frames.to_string());
+        m.insert(
+            "tim_observed_frames".into(),
+            c.banks.iter().map(|b| b.observed_frames.to_string()).collect::<Vec<_>>().join(","),
+        );
+        m
+    }
+
+    /// Serialise to safetensors with the reference names, `num_batches_tracked` (so PyTorch's
+    /// `load_state_dict(strict=True)` accepts it) and `__metadata__`.
+    pub fn to_safetensors(&self, num_batches_tracked: i64) -> Result<Vec<u8>, WeightError> {
+        let tensors = self.named_tensors();
+        let float_bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
+            tensors.into_iter().map(|(n, s, v)| (n, s, bytemuck::cast_slice::<f32, u8>(v).to_vec())).collect();
+        let tracked = num_batches_tracked.to_le_bytes().to_vec();
+        let mut views: Vec<(String, TensorView)> = Vec::new();
+        for (n, s, b) in &float_bytes {
+            views.push((n.clone(), TensorView::new(Dtype::F32, s.clone(), b).map_err(|e| WeightError::Format(e.to_string()))?));
+        }
+        for bn in batchnorm_names(&self.config) {
+            views.push((
+                format!("{bn}.num_batches_tracked"),
+                TensorView::new(Dtype::I64, vec![], &tracked).map_err(|e| WeightError::Format(e.to_string()))?,
+            ));
+        }
+        let meta: HashMap<String, String> = self.config_metadata().into_iter().collect();
+        safetensors::serialize(views, Some(meta)).map_err(|e| WeightError::Format(e.to_string()))
+    }
+
+    pub fn save(&self, path: &Path, num_batches_tracked: i64) -> Result<(), WeightError> {
+        let bytes = self.to_safetensors(num_batches_tracked)?;
+        // Write then rename, so a crash never leaves a half-written weight file behind.
+        let tmp = path.with_extension("safetensors.tmp");
+        let io = |source| WeightError::Io { path: path.display().to_string(), source };
+        std::fs::write(&tmp, bytes).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    /// Seeded random weights with non-trivial BatchNorm statistics, for tests and benchmarks.
+    pub fn random(config: &ModelConfig, seed: u32) -> Self {
+        let mut rng = rand_mt::Mt::new(seed);
+        let mut u = |n: usize, lo: f32, hi: f32| -> Vec<f32> {
+            (0..n).map(|_| lo + (hi - lo) * (rng.next_u32() as f32 / u32::MAX as f32)).collect()
+        };
+        let (k, f, t) = (config.nodes, config.features(), config.seq_len());
+        let stdv = 1.0 / (f as f32).sqrt();
+        let tim = config
+            .banks
+            .iter()
+            .map(|b| {
+                let s = 1.0 / (b.kernel_size as f32).sqrt();
+                ConvBank { weight: u(b.filters * b.kernel_size, -s, s), bias: u(b.filters, -s, s) }
+            })
+            .collect();
+        let bn = |u: &mut dyn FnMut(usize, f32, f32) -> Vec<f32>| BatchNorm {
+            weight: u(k * f, 0.5, 1.5),
+            bias: u(k * f, -0.1, 0.1),
+            running_mean: u(k * f, -0.1, 0.1),
+            running_var: u(k * f, 0.5, 1.5),
+        };
+        let bn1 = bn(&mut u);
+        let mut blocks = Vec::with_capacity(config.blocks);
+        for _ in 0..config.blocks {
+            let gc = |u: &mut dyn FnMut(usize, f32, f32) -> Vec<f32>| GraphConv {
+                weight: u(f * f, -stdv, stdv),
+                att: u(k * k, -stdv, stdv),
+                bias: u(f, -stdv, stdv),
+            };
+            let gc1 = gc(&mut u);
+            let bn1 = bn(&mut u);
+            let gc2 = gc(&mut u);
+            let bn2 = bn(&mut u);
+            blocks.push(GcBlock { gc1, bn1, gc2, bn2 });
+        }
+        let final_weight = u(t * f, -stdv, stdv);
+        let final_bias = u(t, -stdv, stdv);
+        ModelWeights { config: config.clone(), tim, bn1, blocks, final_weight, final_bias, metadata: BTreeMap::new() }
+    }
+}

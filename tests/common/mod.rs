@@ -1,0 +1,104 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use posecast::ModelWeights;
+
+/// `../shared` beside the checkout (or `POSECAST_SHARED`), when it is there.
+pub fn shared() -> Option<PathBuf> {
+    let p = std::env::var_os("POSECAST_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared")));
+    if p.join("testvectors").is_dir() {
+        Some(p)
+    } else {
+        eprintln!("SKIPPED: {} not found; this test needs ../shared (reference vectors and data)", p.display());
+        None
+    }
+}
+
+/// Read one float32 tensor and its shape from a safetensors file.
+pub fn tensor(path: &std::path::Path, name: &str) -> (Vec<usize>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let t = st.tensor(name).unwrap();
+    let v = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    (t.shape().to_vec(), v)
+}
+
+/// The model written the plainest way, element by element, straight from MODEL.md: the
+/// oracle the fast backends are checked against.
+pub fn naive_forward(w: &ModelWeights, input: &[f32], batch: usize) -> Vec<f32> {
+    let c = &w.config;
+    let (k, f, n_in, t) = (c.nodes, c.features(), c.input_n, c.seq_len());
+    let eps = c.bn_eps as f64;
+    let bn = |x: f64, b: &posecast::weights::BatchNorm, i: usize| {
+        (x - b.running_mean[i] as f64) / (b.running_var[i] as f64 + eps).sqrt() * b.weight[i] as f64 + b.bias[i] as f64
+    };
+    let mut out = vec![0f32; batch * k * t];
+    for b in 0..batch {
+        let mut h = vec![0f64; k * f];
+        for node in 0..k {
+            let seq = &input[(b * k + node) * n_in..(b * k + node + 1) * n_in];
+            let mut feats: Vec<f64> = seq[n_in - c.raw_frames..].iter().map(|v| *v as f64).collect();
+            for (bank, conv) in c.banks.iter().zip(&w.tim) {
+                let win = &seq[n_in - bank.observed_frames..];
+                for fi in 0..bank.filters {
+                    for p in 0..bank.positions() {
+                        let mut acc = conv.bias[fi] as f64;
+                        for j in 0..bank.kernel_size {
+                            acc += conv.weight[fi * bank.kernel_size + j] as f64 * win[p + j] as f64;
+                        }
+                        feats.push(acc);
+                    }
+                }
+            }
+            for (i, v) in feats.iter().enumerate() {
+                h[node * f + i] = bn(*v, &w.bn1, node * f + i).tanh();
+            }
+        }
+        let gc = |x: &[f64], g: &posecast::weights::GraphConv, norm: &posecast::weights::BatchNorm| {
+            let mut s = vec![0f64; k * f];
+            for n in 0..k {
+                for o in 0..f {
+                    s[n * f + o] = (0..f).map(|i| x[n * f + i] * g.weight[i * f + o] as f64).sum();
+                }
+            }
+            let mut y = vec![0f64; k * f];
+            for n in 0..k {
+                for o in 0..f {
+                    let v: f64 = (0..k).map(|m| g.att[n * k + m] as f64 * s[m * f + o]).sum::<f64>() + g.bias[o] as f64;
+                    y[n * f + o] = bn(v, norm, n * f + o).tanh();
+                }
+            }
+            y
+        };
+        for blk in &w.blocks {
+            let y = gc(&h, &blk.gc1, &blk.bn1);
+            let y = gc(&y, &blk.gc2, &blk.bn2);
+            for (hv, yv) in h.iter_mut().zip(y) {
+                *hv += yv;
+            }
+        }
+        for node in 0..k {
+            let last = input[(b * k + node) * n_in + n_in - 1] as f64;
+            for j in 0..t {
+                let z: f64 = (0..f).map(|i| h[node * f + i] * w.final_weight[j * f + i] as f64).sum::<f64>();
+                out[(b * k + node) * t + j] = (z + w.final_bias[j] as f64 + last) as f32;
+            }
+        }
+    }
+    out
+}
+
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+/// Deterministic pseudo-random input in mm-like magnitudes.
+pub fn random_input(n: usize, seed: u32) -> Vec<f32> {
+    let mut mt = rand_mt::Mt::new(seed);
+    (0..n).map(|_| (mt.next_u32() as f32 / u32::MAX as f32 - 0.5) * 1000.0).collect()
+}

@@ -1,0 +1,164 @@
+//! Weight files: round trip, config inference, and every load error.
+
+mod common;
+
+use std::collections::HashMap;
+
+use posecast::config::ModelConfig;
+use posecast::weights::{expected_tensors, WeightError};
+use posecast::ModelWeights;
+use safetensors::tensor::{Dtype, TensorView};
+
+fn paper_random() -> ModelWeights {
+    ModelWeights::random(&ModelConfig::paper(10, 25), 7)
+}
+
+/// Re-serialise `w` with one tensor replaced (or removed, with `None`).
+fn with_tensor(w: &ModelWeights, name: &str, replacement: Option<(Dtype, Vec<usize>, Vec<u8>)>) -> Vec<u8> {
+    let tensors = w.named_tensors();
+    let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = tensors
+        .into_iter()
+        .map(|(n, s, v)| (n, Dtype::F32, s, bytemuck::cast_slice::<f32, u8>(v).to_vec()))
+        .collect();
+    owned.retain(|t| t.0 != name);
+    if let Some((d, s, b)) = replacement {
+        owned.push((name.to_string(), d, s, b));
+    }
+    let views: Vec<(String, TensorView)> =
+        owned.iter().map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
+    let meta: HashMap<String, String> = w.config_metadata().into_iter().collect();
+    safetensors::serialize(views, Some(meta)).unwrap()
+}
+
+#[test]
+fn round_trip_keeps_every_tensor_and_the_config() {
+    let w = paper_random();
+    let bytes = w.to_safetensors(123).unwrap();
+    let back = ModelWeights::from_bytes(&bytes).unwrap();
+    assert_eq!(back.config, w.config);
+    for ((n1, s1, v1), (n2, s2, v2)) in w.named_tensors().iter().zip(back.named_tensors().iter()) {
+        assert_eq!((n1, s1), (n2, s2));
+        assert_eq!(v1, v2, "{n1}");
+    }
+    // The reference names, and num_batches_tracked for PyTorch's strict loading.
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let names: Vec<String> = st.names().into_iter().map(str::to_string).collect();
+    assert!(names.contains(&"gcbs.11.gc2.att".to_string()));
+    assert!(names.contains(&"temporal_inception_mod.convolutions.4.conv.weight".to_string()));
+    assert_eq!(st.tensor("gcbs.3.bn2.num_batches_tracked").unwrap().dtype(), Dtype::I64);
+    assert_eq!(names.len(), expected_tensors(&w.config).len() + 25);
+}
+
+#[test]
+fn save_and_load_from_disk() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("m.safetensors");
+    let w = ModelWeights::random(&ModelConfig::paper(10, 10), 3);
+    w.save(&p, 0).unwrap();
+    let back = ModelWeights::load(&p).unwrap();
+    assert_eq!(back.config.output_n, 10);
+    assert_eq!(back.final_weight, w.final_weight);
+    let err = ModelWeights::load(&dir.path().join("absent.safetensors")).unwrap_err();
+    assert!(matches!(err, WeightError::Io { .. }), "{err}");
+}
+
+#[test]
+fn config_is_inferred_from_shapes_without_metadata() {
+    let w = paper_random();
+    let tensors = w.named_tensors();
+    let views: Vec<(String, TensorView)> = tensors
+        .iter()
+        .map(|(n, s, v)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), bytemuck::cast_slice(v)).unwrap()))
+        .collect();
+    let bytes = safetensors::serialize(views, None).unwrap();
+    let back = ModelWeights::from_bytes(&bytes).unwrap();
+    assert_eq!((back.config.input_n, back.config.output_n, back.config.nodes, back.config.blocks), (10, 25, 66, 12));
+    assert_eq!(back.config.features(), 223);
+}
+
+#[test]
+fn other_tim_variants_need_only_metadata() {
+    let mut c = ModelConfig::paper(15, 10);
+    c.banks.push(posecast::config::TimBank { observed_frames: 15, filters: 4, kernel_size: 9 });
+    c.blocks = 2;
+    let w = ModelWeights::random(&c, 1);
+    let back = ModelWeights::from_bytes(&w.to_safetensors(0).unwrap()).unwrap();
+    assert_eq!(back.config.banks, c.banks);
+    assert_eq!(back.config.features(), 223 + 4 * 7);
+    assert_eq!(back.config.input_n, 15);
+}
+
+#[test]
+fn missing_tensor_is_named() {
+    let w = paper_random();
+    let bytes = with_tensor(&w, "gcbs.5.bn1.running_var", None);
+    let err = ModelWeights::from_bytes(&bytes).unwrap_err();
+    assert_eq!(err.to_string(), "tensor `gcbs.5.bn1.running_var` is missing");
+}
+
+#[test]
+fn wrong_shape_is_named() {
+    let w = paper_random();
+    let bytes = with_tensor(&w, "gcbs.2.gc1.bias", Some((Dtype::F32, vec![222], vec![0; 222 * 4])));
+    let err = ModelWeights::from_bytes(&bytes).unwrap_err().to_string();
+    assert!(err.contains("gcbs.2.gc1.bias") && err.contains("[222]") && err.contains("[223]"), "{err}");
+}
+
+#[test]
+fn wrong_dtype_is_named() {
+    let w = paper_random();
+    let bytes = with_tensor(&w, "final.bias", Some((Dtype::F64, vec![35], vec![0; 35 * 8])));
+    let err = ModelWeights::from_bytes(&bytes).unwrap_err().to_string();
+    assert!(err.contains("final.bias") && err.contains("F64"), "{err}");
+}
+
+#[test]
+fn nan_and_infinity_are_rejected() {
+    let w = paper_random();
+    for bad in [f32::NAN, f32::INFINITY] {
+        let mut v = vec![0.5f32; 66 * 223];
+        v[100] = bad;
+        let bytes = with_tensor(&w, "bn1.running_mean", Some((Dtype::F32, vec![66 * 223], bytemuck::cast_slice(&v).to_vec())));
+        let err = ModelWeights::from_bytes(&bytes).unwrap_err().to_string();
+        assert!(err.contains("bn1.running_mean") && err.contains("index 100"), "{err}");
+    }
+}
+
+#[test]
+fn unexpected_tensor_is_rejected() {
+    let w = paper_random();
+    let bytes = with_tensor(&w, "decoder.weight", Some((Dtype::F32, vec![2], vec![0; 8])));
+    let err = ModelWeights::from_bytes(&bytes).unwrap_err().to_string();
+    assert!(err.contains("decoder.weight"), "{err}");
+}
+
+#[test]
+fn truncated_and_foreign_files_are_errors_not_panics() {
+    let bytes = paper_random().to_safetensors(0).unwrap();
+    for cut in [0, 4, 8, 100, bytes.len() / 2, bytes.len() - 1] {
+        let err = ModelWeights::from_bytes(&bytes[..cut]).unwrap_err();
+        assert!(matches!(err, WeightError::Format(_)), "cut {cut}: {err}");
+    }
+    let err = ModelWeights::from_bytes(b"PK\x03\x04 this is a zip file, not safetensors").unwrap_err();
+    assert!(matches!(err, WeightError::Format(_)), "{err}");
+    // A valid safetensors file of some other model.
+    let data = vec![0u8; 16];
+    let views = vec![("encoder.weight".to_string(), TensorView::new(Dtype::F32, vec![4], &data).unwrap())];
+    let foreign = safetensors::serialize(views, None).unwrap();
+    let err = ModelWeights::from_bytes(&foreign).unwrap_err().to_string();
+    assert!(err.contains("temporal_inception_mod.convolutions.0.conv.weight") && err.contains("missing"), "{err}");
+}
+
+#[test]
+fn bad_metadata_is_reported() {
+    let w = paper_random();
+    let tensors = w.named_tensors();
+    let views: Vec<(String, TensorView)> = tensors
+        .iter()
+        .map(|(n, s, v)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), bytemuck::cast_slice(v)).unwrap()))
+        .collect();
+    let meta = HashMap::from([("input_n".to_string(), "ten".to_string())]);
+    let bytes = safetensors::serialize(views, Some(meta)).unwrap();
+    let err = ModelWeights::from_bytes(&bytes).unwrap_err().to_string();
+    assert!(err.contains("input_n") && err.contains("ten"), "{err}");
+}
