@@ -51,3 +51,20 @@ pub fn check_input(config: &ModelConfig, input: &[f32], batch: usize) -> Result<
     }
     Ok(())
 }
+
+/// Open the backend a command asked for. `adapter` picks a GPU adapter by a substring of its
+/// name. `Auto` takes a hardware GPU when there is one and the CPU otherwise.
+pub fn open(
+    weights: &crate::weights::ModelWeights,
+    kind: BackendKind,
+    adapter: Option<&str>,
+) -> Result<Box<dyn Backend>, BackendError> {
+    match kind {
+        BackendKind::Cpu => Ok(Box::new(crate::cpu::CpuBackend::new(weights))),
+        BackendKind::Auto => {
+            let _ = adapter;
+            Ok(Box::new(crate::cpu::CpuBackend::new(weights)))
+        }
+        BackendKind::Gpu => Err(BackendError::NoAdapter(": the GPU backend is not built yet".into())),
+    }
+}

@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand};
 use posecast::backend::{Backend, BackendKind};
 use posecast::baseline::ZeroVelocity;
 use posecast::data::Protocol;
-use posecast::{eval, forecast, CpuBackend, ModelWeights};
+use posecast::{eval, forecast, ModelWeights};
 
 #[derive(Parser)]
 #[command(name = "posecast", version, about = "Human motion forecasting with TIM-GCN")]
@@ -47,6 +47,9 @@ enum Command {
         actions: String,
         #[arg(long, value_enum, default_value = "cpu")]
         backend: BackendKind,
+        /// GPU adapter to use, by a substring of its name.
+        #[arg(long)]
+        adapter: Option<String>,
         /// Print the report as JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -57,25 +60,27 @@ enum Command {
         weights: PathBuf,
         #[arg(long, value_enum, default_value = "cpu")]
         backend: BackendKind,
+        /// GPU adapter to use, by a substring of its name.
+        #[arg(long)]
+        adapter: Option<String>,
         /// Request file, or `-` for standard input.
         #[arg(long, default_value = "-")]
         input: String,
     },
 }
 
-fn load_backend(weights: &PathBuf, kind: BackendKind) -> Result<Box<dyn Backend>> {
+fn load_backend(weights: &PathBuf, kind: BackendKind, adapter: Option<&str>) -> Result<Box<dyn Backend>> {
     let w = ModelWeights::load(weights).with_context(|| format!("loading {}", weights.display()))?;
-    match kind {
-        BackendKind::Cpu | BackendKind::Auto => Ok(Box::new(CpuBackend::new(&w))),
-        BackendKind::Gpu => bail!("the GPU backend is not built yet; use --backend cpu"),
-    }
+    let backend = posecast::backend::open(&w, kind, adapter)?;
+    tracing::info!(backend = backend.kind(), device = %backend.device_name(), model = %w.config.name, "backend ready");
+    Ok(backend)
 }
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Eval { data, weights, baseline, input_n, output_n, protocol, actions, backend, json } => {
+        Command::Eval { data, weights, baseline, input_n, output_n, protocol, actions, backend, adapter, json } => {
             let model: Box<dyn Backend> = match (weights, baseline) {
-                (Some(w), _) => load_backend(&w, backend)?,
+                (Some(w), _) => load_backend(&w, backend, adapter.as_deref())?,
                 (None, Some(Baseline::ZeroVelocity)) => Box::new(ZeroVelocity::new(input_n, output_n)),
                 (None, None) => bail!("give --weights FILE or --baseline zero-velocity"),
             };
@@ -87,8 +92,8 @@ fn run(cli: Cli) -> Result<()> {
                 print!("{}", report.table());
             }
         }
-        Command::Predict { weights, backend, input } => {
-            let model = load_backend(&weights, backend)?;
+        Command::Predict { weights, backend, adapter, input } => {
+            let model = load_backend(&weights, backend, adapter.as_deref())?;
             let mut body = Vec::new();
             if input == "-" {
                 std::io::stdin().read_to_end(&mut body).context("reading the request from standard input")?;
