@@ -5,6 +5,7 @@
 //! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference.
 //! - [`forecast`]: the request/response shared by `posecast predict` and the server.
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity.
+//! - `train` (feature `train`): the candle trainer.
 
 pub mod backend;
 pub mod baseline;
@@ -13,6 +14,8 @@ pub mod cpu;
 pub mod data;
 pub mod eval;
 pub mod forecast;
+#[cfg(feature = "train")]
+pub mod train;
 pub mod weights;
 
 pub use backend::{Backend, BackendError, BackendKind};

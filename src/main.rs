@@ -67,6 +67,131 @@ enum Command {
         #[arg(long, default_value = "-")]
         input: String,
     },
+    /// Train TIM-GCN on Human3.6M with the paper's recipe (candle, CPU).
+    #[cfg(feature = "train")]
+    Train(TrainArgs),
+}
+
+#[cfg(feature = "train")]
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Human3.6M directory.
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    input_n: usize,
+    #[arg(long, default_value_t = 25)]
+    output_n: usize,
+    /// Where the best-on-validation weights go.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 50)]
+    epochs: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 5e-4)]
+    lr: f64,
+    /// Multiply the learning rate by `lr_gamma` every this many epochs.
+    #[arg(long, default_value_t = 2)]
+    lr_decay_every: usize,
+    #[arg(long, default_value_t = 0.96)]
+    lr_gamma: f64,
+    #[arg(long, default_value_t = 0.5)]
+    dropout: f32,
+    /// Gradient-norm clip (0 disables).
+    #[arg(long, default_value_t = 1.0)]
+    max_norm: f64,
+    /// Stop (with a checkpoint) after this long, e.g. `2h`, `45m`, `90s`.
+    #[arg(long, value_parser = parse_duration)]
+    time_budget: Option<std::time::Duration>,
+    /// Stop (with a checkpoint) after this many training samples.
+    #[arg(long)]
+    max_samples: Option<u64>,
+    /// Continue from a checkpoint.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Checkpoint path (default: OUT with `.ckpt.safetensors`).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Per-epoch CSV log (default: OUT with `.log.csv`).
+    #[arg(long)]
+    log: Option<PathBuf>,
+    /// Minutes between checkpoints.
+    #[arg(long, default_value_t = 5.0)]
+    checkpoint_minutes: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Skip the standard test protocol after each epoch.
+    #[arg(long)]
+    no_test: bool,
+    /// No progress bar (for logs).
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[cfg(feature = "train")]
+fn parse_duration(s: &str) -> Result<std::time::Duration, String> {
+    let s = s.trim();
+    let (num, unit) = s.split_at(s.find(|c: char| c.is_ascii_alphabetic()).unwrap_or(s.len()));
+    let v: f64 = num.trim().parse().map_err(|_| format!("`{s}` is not a duration like 2h, 45m or 90s"))?;
+    let secs = match unit {
+        "h" => v * 3600.0,
+        "m" | "min" => v * 60.0,
+        "s" | "" => v,
+        _ => return Err(format!("unknown unit `{unit}` in `{s}` (use h, m or s)")),
+    };
+    if !(secs > 0.0 && secs.is_finite()) {
+        return Err(format!("`{s}` must be positive"));
+    }
+    Ok(std::time::Duration::from_secs_f64(secs))
+}
+
+#[cfg(feature = "train")]
+fn run_train(a: TrainArgs) -> Result<()> {
+    use posecast::train::{train, TrainOptions};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let mut opts = TrainOptions::paper(a.data, a.input_n, a.output_n, a.out);
+    opts.epochs = a.epochs;
+    opts.batch = a.batch;
+    opts.lr = a.lr;
+    opts.lr_decay_every = a.lr_decay_every;
+    opts.lr_gamma = a.lr_gamma;
+    opts.dropout = a.dropout;
+    opts.max_norm = (a.max_norm > 0.0).then_some(a.max_norm);
+    opts.time_budget = a.time_budget;
+    opts.max_samples = a.max_samples;
+    opts.resume = a.resume;
+    opts.seed = a.seed;
+    opts.test_each_epoch = !a.no_test;
+    opts.progress = !a.quiet;
+    opts.checkpoint_every = std::time::Duration::from_secs_f64(a.checkpoint_minutes * 60.0);
+    if let Some(c) = a.checkpoint {
+        opts.checkpoint = c;
+    }
+    if let Some(l) = a.log {
+        opts.log_csv = l;
+    }
+    if !(0.0..1.0).contains(&opts.dropout) || opts.batch < 2 {
+        bail!("dropout must be in [0, 1) and batch at least 2");
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || {
+        eprintln!("\ninterrupted: saving a checkpoint at the next step");
+        flag.store(true, Ordering::Relaxed);
+    })
+    .context("installing the Ctrl-C handler")?;
+    let outcome = train(&opts, stop)?;
+    eprintln!(
+        "trained {} samples in total ({:.1} samples/s this run), epoch {}, best validation {:?}; checkpoint {}",
+        outcome.state.samples_seen,
+        outcome.samples_per_s,
+        outcome.state.epoch,
+        outcome.state.best_validation,
+        opts.checkpoint.display()
+    );
+    Ok(())
 }
 
 fn load_backend(weights: &PathBuf, kind: BackendKind, adapter: Option<&str>) -> Result<Box<dyn Backend>> {
@@ -104,6 +229,8 @@ fn run(cli: Cli) -> Result<()> {
             let response = forecast::forecast(model.as_ref(), &prepared)?;
             println!("{}", serde_json::to_string(&response)?);
         }
+        #[cfg(feature = "train")]
+        Command::Train(args) => run_train(args)?,
     }
     Ok(())
 }

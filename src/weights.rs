@@ -257,6 +257,12 @@ impl ModelWeights {
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, WeightError> {
+        Self::from_bytes_with(bytes, &|_| false)
+    }
+
+    /// Like [`Self::from_bytes`], tolerating extra tensors for which `extra` is true (the
+    /// trainer's checkpoints keep optimiser state beside the weights).
+    pub fn from_bytes_with(bytes: &[u8], extra: &dyn Fn(&str) -> bool) -> Result<Self, WeightError> {
         let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
         let metadata: BTreeMap<String, String> =
             header.metadata().clone().map(|m: HashMap<String, String>| m.into_iter().collect()).unwrap_or_default();
@@ -265,7 +271,7 @@ impl ModelWeights {
         let expected = expected_tensors(&config);
         let known: std::collections::HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
         for name in st.names() {
-            if !known.contains(name) && !name.ends_with(".num_batches_tracked") {
+            if !known.contains(name) && !name.ends_with(".num_batches_tracked") && !extra(name) {
                 return Err(WeightError::Unexpected(name.to_string()));
             }
         }
@@ -344,9 +350,22 @@ impl ModelWeights {
     /// Serialise to safetensors with the reference names, `num_batches_tracked` (so PyTorch's
     /// `load_state_dict(strict=True)` accepts it) and `__metadata__`.
     pub fn to_safetensors(&self, num_batches_tracked: i64) -> Result<Vec<u8>, WeightError> {
+        self.to_safetensors_with(num_batches_tracked, &[], BTreeMap::new())
+    }
+
+    /// Like [`Self::to_safetensors`], with extra float tensors and metadata entries.
+    pub fn to_safetensors_with(
+        &self,
+        num_batches_tracked: i64,
+        extra: &[(String, Vec<usize>, &[f32])],
+        extra_metadata: BTreeMap<String, String>,
+    ) -> Result<Vec<u8>, WeightError> {
         let tensors = self.named_tensors();
-        let float_bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-            tensors.into_iter().map(|(n, s, v)| (n, s, bytemuck::cast_slice::<f32, u8>(v).to_vec())).collect();
+        let float_bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+            .into_iter()
+            .chain(extra.iter().map(|(n, s, v)| (n.clone(), s.clone(), *v)))
+            .map(|(n, s, v)| (n, s, bytemuck::cast_slice::<f32, u8>(v).to_vec()))
+            .collect();
         let tracked = num_batches_tracked.to_le_bytes().to_vec();
         let mut views: Vec<(String, TensorView)> = Vec::new();
         for (n, s, b) in &float_bytes {
@@ -358,17 +377,12 @@ impl ModelWeights {
                 TensorView::new(Dtype::I64, vec![], &tracked).map_err(|e| WeightError::Format(e.to_string()))?,
             ));
         }
-        let meta: HashMap<String, String> = self.config_metadata().into_iter().collect();
+        let meta: HashMap<String, String> = self.config_metadata().into_iter().chain(extra_metadata).collect();
         safetensors::serialize(views, Some(meta)).map_err(|e| WeightError::Format(e.to_string()))
     }
 
     pub fn save(&self, path: &Path, num_batches_tracked: i64) -> Result<(), WeightError> {
-        let bytes = self.to_safetensors(num_batches_tracked)?;
-        // Write then rename, so a crash never leaves a half-written weight file behind.
-        let tmp = path.with_extension("safetensors.tmp");
-        let io = |source| WeightError::Io { path: path.display().to_string(), source };
-        std::fs::write(&tmp, bytes).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        write_atomically(path, &self.to_safetensors(num_batches_tracked)?)
     }
 
     /// Seeded random weights with non-trivial BatchNorm statistics, for tests and benchmarks.
@@ -411,4 +425,14 @@ impl ModelWeights {
         let final_bias = u(t, -stdv, stdv);
         ModelWeights { config: config.clone(), tim, bn1, blocks, final_weight, final_bias, metadata: BTreeMap::new() }
     }
+}
+
+/// Write then rename, so a crash never leaves a half-written file behind.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), WeightError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let io = |source| WeightError::Io { path: path.display().to_string(), source };
+    std::fs::write(&tmp, bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
 }

@@ -1,0 +1,444 @@
+//! `posecast train`: the paper's recipe on Human3.6M, in candle on the CPU.
+//!
+//! Adam at 5e-4, multiplied by 0.96 every 2 epochs; gradient norm clipped to 1; dropout 0.5;
+//! batch 16; loss = mean 3-D distance over the 22 joints and all frames (the observed ones are
+//! reconstructed too); training windows from S1, S6, S7, S8, S9; validation on S11 after
+//! every epoch, the best on validation exported. Checkpoints (weights, optimiser state,
+//! epoch, position in the epoch's order) are written every few minutes and on Ctrl-C;
+//! `--resume` continues exactly where a run stopped, because the data order and the dropout
+//! masks are functions of (seed, epoch) and (seed, step).
+
+pub mod model;
+pub mod optim;
+pub mod rng;
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::config::ModelConfig;
+use crate::cpu::CpuBackend;
+use crate::data::h36m::{TRAIN_SUBJECTS, VALIDATION_SUBJECTS};
+use crate::data::{Dataset, Protocol, ACTIONS};
+use crate::eval;
+use crate::weights::{write_atomically, ModelWeights};
+use model::TimGcn;
+use optim::Adam;
+
+/// What a training run is asked to do.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub data: PathBuf,
+    pub input_n: usize,
+    pub output_n: usize,
+    /// Where the best-on-validation weights are exported.
+    pub out: PathBuf,
+    pub checkpoint: PathBuf,
+    pub log_csv: PathBuf,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub lr_decay_every: usize,
+    pub lr_gamma: f64,
+    pub max_norm: Option<f64>,
+    pub dropout: f32,
+    pub seed: u64,
+    pub resume: Option<PathBuf>,
+    pub time_budget: Option<Duration>,
+    /// Stop after this many training samples (tests, quick runs).
+    pub max_samples: Option<u64>,
+    pub checkpoint_every: Duration,
+    /// Subjects for training and validation (the paper's by default).
+    pub train_subjects: Vec<u8>,
+    pub validation_subjects: Vec<u8>,
+    pub actions: Vec<&'static str>,
+    /// Score the standard test protocol after every epoch (needs S5).
+    pub test_each_epoch: bool,
+    pub progress: bool,
+}
+
+impl TrainOptions {
+    pub fn paper(data: PathBuf, input_n: usize, output_n: usize, out: PathBuf) -> Self {
+        let stem = out.with_extension("");
+        TrainOptions {
+            checkpoint: PathBuf::from(format!("{}.ckpt.safetensors", stem.display())),
+            log_csv: PathBuf::from(format!("{}.log.csv", stem.display())),
+            data,
+            input_n,
+            output_n,
+            out,
+            epochs: 50,
+            batch: 16,
+            lr: 5e-4,
+            lr_decay_every: 2,
+            lr_gamma: 0.96,
+            max_norm: Some(1.0),
+            dropout: 0.5,
+            seed: 1,
+            resume: None,
+            time_budget: None,
+            max_samples: None,
+            checkpoint_every: Duration::from_secs(300),
+            train_subjects: TRAIN_SUBJECTS.to_vec(),
+            validation_subjects: VALIDATION_SUBJECTS.to_vec(),
+            actions: ACTIONS.to_vec(),
+            test_each_epoch: true,
+            progress: true,
+        }
+    }
+
+    /// The learning rate during epoch `epoch` (0-based): decayed at the start of every
+    /// `lr_decay_every`-th epoch, as the reference does.
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        self.lr * self.lr_gamma.powi(((epoch + 1) / self.lr_decay_every.max(1)) as i32)
+    }
+}
+
+/// Where a run stands; stored in every checkpoint.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct TrainState {
+    pub epoch: usize,
+    /// Windows of this epoch's order already trained on.
+    pub position: usize,
+    pub step: u64,
+    pub samples_seen: u64,
+    pub best_validation: Option<f64>,
+    pub epoch_loss_sum: f64,
+    pub epoch_loss_count: u64,
+    pub elapsed_s: f64,
+    pub seed: u64,
+    pub batch: usize,
+}
+
+/// How a call to [`train`] ended.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    pub state: TrainState,
+    pub stopped_early: bool,
+    pub samples_per_s: f64,
+    pub last_loss: f64,
+}
+
+/// Build a batch: inputs (nodes * batch, input_n) row `node * batch + b`, targets
+/// (nodes, batch, seq_len).
+pub fn make_batch(ds: &Dataset, ids: &[u32], config: &ModelConfig, device: &Device) -> candle_core::Result<(Tensor, Tensor)> {
+    let (k, t, n_in, b) = (config.nodes, config.seq_len(), config.input_n, ids.len());
+    let mut input = vec![0f32; k * b * n_in];
+    let mut target = vec![0f32; k * b * t];
+    let mut w = vec![0f32; k * t];
+    for (bi, &id) in ids.iter().enumerate() {
+        ds.model_window(id as usize, &mut w);
+        for node in 0..k {
+            let row = &w[node * t..(node + 1) * t];
+            input[(node * b + bi) * n_in..(node * b + bi + 1) * n_in].copy_from_slice(&row[..n_in]);
+            target[(node * b + bi) * t..(node * b + bi + 1) * t].copy_from_slice(row);
+        }
+    }
+    Ok((Tensor::from_vec(input, (k * b, n_in), device)?, Tensor::from_vec(target, (k, b, t), device)?))
+}
+
+/// Mean 3-D error over all frames and windows of a dataset, in eval mode (the reference's
+/// validation number), through the CPU backend.
+pub fn validation_error(weights: &ModelWeights, ds: &Dataset) -> Result<f64> {
+    use crate::backend::Backend;
+    let cpu = CpuBackend::new(weights);
+    let c = &weights.config;
+    let (k, t, n_in) = (c.nodes, c.seq_len(), c.input_n);
+    let mut sum = 0f64;
+    let mut w = vec![0f32; k * t];
+    for start in (0..ds.len()).step_by(512) {
+        let end = (start + 512).min(ds.len());
+        let mut input = Vec::with_capacity((end - start) * k * n_in);
+        let mut truth = Vec::with_capacity((end - start) * k * t);
+        for i in start..end {
+            ds.model_window(i, &mut w);
+            for node in 0..k {
+                input.extend_from_slice(&w[node * t..node * t + n_in]);
+            }
+            truth.extend_from_slice(&w);
+        }
+        let out = cpu.forward(&input, end - start)?;
+        for b in 0..end - start {
+            for j in 0..k / 3 {
+                for f in 0..t {
+                    let d: f64 = (0..3)
+                        .map(|a| {
+                            let i = (b * k + 3 * j + a) * t + f;
+                            ((out[i] - truth[i]) as f64).powi(2)
+                        })
+                        .sum();
+                    sum += d.sqrt();
+                }
+            }
+        }
+    }
+    Ok(sum / (ds.len() * (k / 3) * t) as f64)
+}
+
+fn save_checkpoint(path: &Path, model: &mut TimGcn, adam: &Adam, state: &TrainState) -> Result<()> {
+    let weights = model.export()?;
+    let mut extra_values: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+    for (i, (m, v)) in adam.m.iter().zip(&adam.v).enumerate() {
+        extra_values.push((format!("optim.m.{i}"), m.dims().to_vec(), m.flatten_all()?.to_vec1()?));
+        extra_values.push((format!("optim.v.{i}"), v.dims().to_vec(), v.flatten_all()?.to_vec1()?));
+    }
+    let extra: Vec<(String, Vec<usize>, &[f32])> = extra_values.iter().map(|(n, s, v)| (n.clone(), s.clone(), v.as_slice())).collect();
+    let mut meta = BTreeMap::new();
+    meta.insert("train_state".to_string(), serde_json::to_string(state)?);
+    meta.insert("optim_step".to_string(), adam.step.to_string());
+    let bytes = weights.to_safetensors_with(state.step as i64, &extra, meta)?;
+    write_atomically(path, &bytes)?;
+    Ok(())
+}
+
+fn load_checkpoint(path: &Path, device: &Device) -> Result<(TimGcn, Adam, TrainState)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
+    let weights = ModelWeights::from_bytes_with(&bytes, &|n| n.starts_with("optim."))
+        .with_context(|| format!("loading checkpoint {}", path.display()))?;
+    let state: TrainState = serde_json::from_str(
+        weights.metadata.get("train_state").context("checkpoint has no train_state metadata: not a training checkpoint")?,
+    )?;
+    let model = TimGcn::from_weights(&weights, device)?;
+    let mut adam = Adam::new(model.vars())?;
+    adam.step = weights.metadata.get("optim_step").and_then(|s| s.parse().ok()).unwrap_or(state.step);
+    let st = safetensors::SafeTensors::deserialize(&bytes)?;
+    for i in 0..adam.m.len() {
+        for (which, dst) in [("m", &mut adam.m[i]), ("v", &mut adam.v[i])] {
+            let name = format!("optim.{which}.{i}");
+            let t = st.tensor(&name).with_context(|| format!("checkpoint lacks {name}"))?;
+            let values: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            if values.len() != dst.elem_count() {
+                bail!("checkpoint tensor {name} has {} values, expected {}", values.len(), dst.elem_count());
+            }
+            *dst = Tensor::from_vec(values, dst.dims(), device)?;
+        }
+    }
+    Ok((model, adam, state))
+}
+
+fn csv_header(output_n: usize, actions: &[&str], frame_ms: u32) -> String {
+    let mut h = String::from("epoch,lr,t_l,v_3d,samples_seen,elapsed_s");
+    for a in actions {
+        for (ms, _) in eval::eval_frames(output_n, frame_ms) {
+            h += &format!(",{a}3d{ms}");
+        }
+    }
+    h
+}
+
+/// Run (or continue) training. `stop` ends the run at the next step with a checkpoint.
+pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome> {
+    let device = Device::Cpu;
+    let config = ModelConfig::paper(opts.input_n, opts.output_n);
+    config.validate()?;
+    let seq_len = config.seq_len();
+    tracing::info!("loading training data (S{:?}) from {}", opts.train_subjects, opts.data.display());
+    let train_set = Dataset::all_windows(&opts.data, &opts.train_subjects, &opts.actions, seq_len)?;
+    let val_set = Dataset::all_windows(&opts.data, &opts.validation_subjects, &opts.actions, seq_len)?;
+    if train_set.is_empty() {
+        bail!("no training windows in {}", opts.data.display());
+    }
+    tracing::info!(train = train_set.len(), validation = val_set.len(), "windows");
+
+    let (mut model, mut adam, mut state) = match &opts.resume {
+        Some(ckpt) => {
+            let (m, a, s) = load_checkpoint(ckpt, &device)?;
+            if m.config.input_n != opts.input_n || m.config.output_n != opts.output_n {
+                bail!("checkpoint is {} -> {}, asked for {} -> {}", m.config.input_n, m.config.output_n, opts.input_n, opts.output_n);
+            }
+            if s.batch != opts.batch || s.seed != opts.seed {
+                tracing::warn!("resuming with batch {} seed {} (checkpoint: batch {} seed {})", opts.batch, opts.seed, s.batch, s.seed);
+            }
+            tracing::info!(epoch = s.epoch + 1, position = s.position, samples = s.samples_seen, "resumed from {}", ckpt.display());
+            (m, a, s)
+        }
+        None => {
+            let w = model::init_weights(&config, opts.seed);
+            let m = TimGcn::from_weights(&w, &device)?;
+            let a = Adam::new(m.vars())?;
+            (m, a, TrainState { seed: opts.seed, batch: opts.batch, ..Default::default() })
+        }
+    };
+    state.batch = opts.batch;
+    state.seed = opts.seed;
+
+    let new_log = !opts.log_csv.exists() || opts.resume.is_none();
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(!new_log)
+        .write(true)
+        .truncate(new_log)
+        .open(&opts.log_csv)
+        .with_context(|| format!("opening {}", opts.log_csv.display()))?;
+    if new_log {
+        writeln!(log, "{}", csv_header(opts.output_n, &opts.actions, config.frame_ms()))?;
+    }
+
+    let started = Instant::now();
+    let elapsed_before = state.elapsed_s;
+    let mut last_checkpoint = Instant::now();
+    let samples_at_start = state.samples_seen;
+    let mut last_loss = f64::NAN;
+    let mut stopped_early = false;
+
+    let per_epoch = train_set.len();
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(per_epoch as u64)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} {per_sec} eta {eta} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+
+    'epochs: while state.epoch < opts.epochs {
+        let lr = opts.lr_at(state.epoch);
+        let order = rng::epoch_order(per_epoch, opts.seed, state.epoch);
+        bar.set_prefix(format!("{}/{} lr {lr:.2e}", state.epoch + 1, opts.epochs));
+        bar.set_position(state.position as u64);
+        while state.position < per_epoch {
+            let end = (state.position + opts.batch).min(per_epoch);
+            let ids = &order[state.position..end];
+            // The reference skips a final batch of one (BatchNorm needs two samples).
+            if ids.len() > 1 {
+                let (x, target) = make_batch(&train_set, ids, &config, &device)?;
+                let masks = model::dropout_masks(&config, ids.len(), opts.dropout, opts.seed, state.step, &device)?;
+                let pred = model.forward(&x, ids.len(), Some(&masks))?;
+                let loss = TimGcn::loss(&pred, &target)?;
+                let grads = loss.backward()?;
+                adam.step(&grads, lr, opts.max_norm)?;
+                last_loss = loss.to_scalar::<f32>()? as f64;
+                if !last_loss.is_finite() {
+                    bail!("training diverged: loss {last_loss} at step {}", state.step);
+                }
+                state.epoch_loss_sum += last_loss * ids.len() as f64;
+                state.epoch_loss_count += ids.len() as u64;
+                state.samples_seen += ids.len() as u64;
+                state.step += 1;
+            }
+            state.position = end;
+            bar.set_position(end as u64);
+            let secs = started.elapsed().as_secs_f64();
+            bar.set_message(format!(
+                "loss {last_loss:.2} | {:.1} samples/s",
+                (state.samples_seen - samples_at_start) as f64 / secs.max(1e-9)
+            ));
+            let over_budget = opts.time_budget.is_some_and(|b| started.elapsed() >= b);
+            let over_samples = opts.max_samples.is_some_and(|m| state.samples_seen - samples_at_start >= m);
+            if stop.load(Ordering::Relaxed) || over_budget || over_samples {
+                stopped_early = state.position < per_epoch;
+                if !stopped_early {
+                    break;
+                }
+                state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
+                save_checkpoint(&opts.checkpoint, &mut model, &adam, &state)?;
+                tracing::info!(samples = state.samples_seen, "stopped mid-epoch; checkpoint {}", opts.checkpoint.display());
+                break 'epochs;
+            }
+            if last_checkpoint.elapsed() >= opts.checkpoint_every {
+                state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
+                save_checkpoint(&opts.checkpoint, &mut model, &adam, &state)?;
+                last_checkpoint = Instant::now();
+            }
+        }
+        // End of epoch: validate, test, log, keep the best.
+        let weights = model.export()?;
+        let v_3d = if val_set.is_empty() { f64::NAN } else { validation_error(&weights, &val_set)? };
+        let t_l = state.epoch_loss_sum / state.epoch_loss_count.max(1) as f64;
+        state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
+        let mut row = format!(
+            "{},{lr},{t_l},{v_3d},{},{:.0}",
+            state.epoch + 1,
+            state.samples_seen,
+            state.elapsed_s
+        );
+        if opts.test_each_epoch {
+            let cpu = CpuBackend::new(&weights);
+            let report = eval::evaluate(&cpu, &opts.data, Protocol::Standard, &opts.actions)?;
+            for a in &opts.actions {
+                let cols = eval::eval_frames(opts.output_n, config.frame_ms()).len();
+                let vals = report.action(a).unwrap_or_else(|| vec![f64::NAN; cols]);
+                for v in vals {
+                    row += &format!(",{v}");
+                }
+            }
+            tracing::info!("epoch {} test average: {:?}", state.epoch + 1, report.average);
+        }
+        writeln!(log, "{row}")?;
+        log.flush()?;
+        tracing::info!(epoch = state.epoch + 1, train_loss = t_l, validation = v_3d, "epoch done");
+        let better = state.best_validation.is_none_or(|b| v_3d < b) || (v_3d.is_nan() && state.best_validation.is_none());
+        if better {
+            state.best_validation = if v_3d.is_nan() { None } else { Some(v_3d) };
+            export(&model, &opts.out, &state, opts, per_epoch)?;
+        }
+        state.epoch += 1;
+        state.position = 0;
+        state.epoch_loss_sum = 0.0;
+        state.epoch_loss_count = 0;
+        save_checkpoint(&opts.checkpoint, &mut model, &adam, &state)?;
+        last_checkpoint = Instant::now();
+        if stop.load(Ordering::Relaxed)
+            || opts.time_budget.is_some_and(|b| started.elapsed() >= b)
+            || opts.max_samples.is_some_and(|m| state.samples_seen - samples_at_start >= m)
+        {
+            stopped_early = state.epoch < opts.epochs;
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    Ok(TrainOutcome {
+        samples_per_s: (state.samples_seen - samples_at_start) as f64 / secs.max(1e-9),
+        state,
+        stopped_early,
+        last_loss,
+    })
+}
+
+/// Export the model as a weight file with the reference names and a descriptive metadata.
+pub fn export(model: &TimGcn, path: &Path, state: &TrainState, opts: &TrainOptions, train_windows: usize) -> Result<()> {
+    let mut w = model.export()?;
+    let m = &mut w.metadata;
+    m.insert("dataset".into(), "Human3.6M (S1, S6, S7, S8, S9 train; S11 validation)".into());
+    m.insert("epochs".into(), format!("{:.3}", state.samples_seen as f64 / train_windows.max(1) as f64));
+    m.insert("samples_seen".into(), state.samples_seen.to_string());
+    m.insert("batch".into(), opts.batch.to_string());
+    m.insert("lr".into(), opts.lr.to_string());
+    if let Some(v) = state.best_validation {
+        m.insert("validation_mm".into(), format!("{v:.3}"));
+    }
+    m.insert("trainer".into(), format!("posecast {}", env!("CARGO_PKG_VERSION")));
+    m.insert("date".into(), chrono_free_date());
+    m.insert(
+        "licence".into(),
+        "Trained on Human3.6M: non-commercial research use only, as the dataset's licence requires.".into(),
+    );
+    w.save(path, state.step as i64)?;
+    tracing::info!("exported {}", path.display());
+    Ok(())
+}
+
+/// Today's date (UTC) as YYYY-MM-DD without a date crate.
+fn chrono_free_date() -> String {
+    let days = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs() / 86_400).unwrap_or(0) as i64;
+    // Civil-from-days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
+    format!("{y:04}-{m:02}-{d:02}")
+}
