@@ -9,11 +9,11 @@
 
 use std::sync::Mutex;
 
-use gemm::Parallelism;
 use rayon::prelude::*;
 
 use crate::backend::{check_input, Backend, BackendError};
 use crate::config::ModelConfig;
+use crate::linalg::{matmul, View};
 use crate::weights::ModelWeights;
 
 /// Per-(node, feature) affine: `y = x * scale + shift`.
@@ -98,46 +98,6 @@ impl CpuBackend {
         }
     }
 
-    fn parallelism(&self, m: usize, n: usize, k: usize) -> Parallelism {
-        // Below this size thread hand-off costs more than it saves.
-        if self.threads > 1 && m * n * k >= 1 << 18 {
-            Parallelism::Rayon(self.threads)
-        } else {
-            Parallelism::None
-        }
-    }
-
-    /// `dst (m, n) = lhs (m, k) @ rhs (k, n)`, all row-major unless strides say otherwise.
-    #[allow(clippy::too_many_arguments)]
-    fn matmul(&self, m: usize, n: usize, k: usize, dst: &mut [f32], lhs: &[f32], rhs: &[f32], rhs_cs: isize, rhs_rs: isize) {
-        assert!(dst.len() >= m * n && lhs.len() >= m * k);
-        assert!(rhs.len() as isize > (n as isize - 1) * rhs_cs + (k as isize - 1) * rhs_rs);
-        // SAFETY: the asserts above keep every index gemm touches inside the three slices.
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                dst.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                lhs.as_ptr(),
-                1,
-                k as isize,
-                rhs.as_ptr(),
-                rhs_cs,
-                rhs_rs,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                self.parallelism(m, n, k),
-            )
-        }
-    }
-
     fn forward_into(&self, input: &[f32], batch: usize, sc: &mut Scratch) -> Vec<f32> {
         let c = &self.config;
         let (k, f, t, n_in) = (c.nodes, c.features(), c.seq_len(), c.input_n);
@@ -166,9 +126,9 @@ impl CpuBackend {
             // `y` and add their output to `h`, which is the residual.
             let second = i % 2 == 1;
             let src: &[f32] = if second { y } else { h };
-            self.matmul(rows, f, f, s, src, &layer.weight, 1, f as isize);
+            matmul(s, View::new(src, rows, f), View::new(&layer.weight, f, f), false, self.threads);
             // y = A @ s, with s viewed as (nodes, batch * F).
-            self.matmul(k, batch * f, k, y, &layer.att, s, 1, (batch * f) as isize);
+            matmul(y, View::new(&layer.att, k, k), View::new(s, k, batch * f), false, self.threads);
             let affine = &layer.affine;
             let per_node = batch * f;
             if second {
@@ -191,7 +151,7 @@ impl CpuBackend {
         }
 
         // z = h @ final.weight^T: (rows, F) x (F, T).
-        self.matmul(rows, t, f, z, h, &self.final_weight, f as isize, 1);
+        matmul(z, View::new(h, rows, f), View::new(&self.final_weight, t, f).t(), false, self.threads);
         let mut out = vec![0.0f32; batch * k * t];
         out.par_chunks_mut(k * t).enumerate().for_each(|(b, seq_out)| {
             for node in 0..k {

@@ -14,6 +14,7 @@ pub mod cpu;
 pub mod data;
 pub mod eval;
 pub mod forecast;
+pub mod linalg;
 #[cfg(feature = "train")]
 pub mod train;
 pub mod weights;

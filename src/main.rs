@@ -127,6 +127,9 @@ struct TrainArgs {
     /// No progress bar (for logs).
     #[arg(long)]
     quiet: bool,
+    /// Training engine: the fast native backward, or candle's autograd.
+    #[arg(long, value_enum, default_value = "native")]
+    engine: posecast::train::EngineKind,
 }
 
 #[cfg(feature = "train")]
@@ -165,6 +168,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
     opts.seed = a.seed;
     opts.test_each_epoch = !a.no_test;
     opts.progress = !a.quiet;
+    opts.engine = a.engine;
     opts.checkpoint_every = std::time::Duration::from_secs_f64(a.checkpoint_minutes * 60.0);
     if let Some(c) = a.checkpoint {
         opts.checkpoint = c;

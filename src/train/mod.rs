@@ -9,6 +9,7 @@
 //! masks are functions of (seed, epoch) and (seed, step).
 
 pub mod model;
+pub mod native;
 pub mod optim;
 pub mod rng;
 
@@ -30,7 +31,110 @@ use crate::data::{Dataset, Protocol, ACTIONS};
 use crate::eval;
 use crate::weights::{write_atomically, ModelWeights};
 use model::TimGcn;
+use native::{NativeAdam, NativeModel, Params};
 use optim::Adam;
+
+/// Which implementation computes the training steps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EngineKind {
+    /// Hand-written backward over large fused products (fast; checked against candle).
+    Native,
+    /// candle's autograd (the reference for the native engine's gradients).
+    Candle,
+}
+
+/// A model with its optimiser, behind one interface for the training loop.
+pub enum Engine {
+    Native(NativeModel, NativeAdam),
+    Candle(TimGcn, Adam),
+}
+
+impl Engine {
+    pub fn new(kind: EngineKind, weights: &ModelWeights, m: Option<Params>, v: Option<Params>, step: u64) -> Result<Self> {
+        match kind {
+            EngineKind::Native => {
+                let model = NativeModel::new(weights);
+                let mut adam = NativeAdam::new(&model.params);
+                if let (Some(m), Some(v)) = (m, v) {
+                    check_moments(&model.params, &m)?;
+                    check_moments(&model.params, &v)?;
+                    adam.m = m;
+                    adam.v = v;
+                }
+                adam.step = step;
+                Ok(Engine::Native(model, adam))
+            }
+            EngineKind::Candle => {
+                let dev = Device::Cpu;
+                let model = TimGcn::from_weights(weights, &dev)?;
+                let mut adam = Adam::new(model.vars())?;
+                if let (Some(m), Some(v)) = (m, v) {
+                    for (i, var) in model.vars().iter().enumerate() {
+                        let dims = var.as_tensor().dims().to_vec();
+                        if m[i].len() != var.as_tensor().elem_count() || v[i].len() != m[i].len() {
+                            bail!("optimiser state {i} has {} values, the parameter {}", m[i].len(), var.as_tensor().elem_count());
+                        }
+                        adam.m[i] = Tensor::from_slice(&m[i], dims.as_slice(), &dev)?;
+                        adam.v[i] = Tensor::from_slice(&v[i], dims.as_slice(), &dev)?;
+                    }
+                }
+                adam.step = step;
+                Ok(Engine::Candle(model, adam))
+            }
+        }
+    }
+
+    /// One optimisation step on a batch; returns the loss before the step.
+    pub fn step(&mut self, x: Vec<f32>, target: Vec<f32>, batch: usize, masks: Vec<Vec<f32>>, lr: f64, max_norm: Option<f64>) -> Result<f64> {
+        match self {
+            Engine::Native(model, adam) => {
+                let pred = model.forward_train(&x, batch, &masks);
+                let (loss, dpred) = model.loss(&pred, &target, batch);
+                let mut grads = model.backward(&x, batch, &dpred, &masks);
+                adam.step(&mut model.params, &mut grads, lr, max_norm);
+                Ok(loss)
+            }
+            Engine::Candle(model, adam) => {
+                let c = model.config.clone();
+                let dev = model.device().clone();
+                let x = Tensor::from_vec(x, (c.nodes * batch, c.input_n), &dev)?;
+                let target = Tensor::from_vec(target, (c.nodes, batch, c.seq_len()), &dev)?;
+                let masks = model::masks_to_tensors(&c, batch, masks, &dev)?;
+                let pred = model.forward(&x, batch, Some(&masks))?;
+                let loss = TimGcn::loss(&pred, &target)?;
+                let grads = loss.backward()?;
+                adam.step(&grads, lr, max_norm)?;
+                Ok(loss.to_scalar::<f32>()? as f64)
+            }
+        }
+    }
+
+    pub fn export(&self) -> Result<ModelWeights> {
+        match self {
+            Engine::Native(model, _) => Ok(model.export()),
+            Engine::Candle(model, _) => Ok(model.export()?),
+        }
+    }
+
+    /// Adam's first and second moments, flat, in parameter order, and its step count.
+    pub fn optimizer_state(&self) -> Result<(Params, Params, u64)> {
+        match self {
+            Engine::Native(_, adam) => Ok((adam.m.clone(), adam.v.clone(), adam.step)),
+            Engine::Candle(_, adam) => {
+                let flat = |ts: &[Tensor]| ts.iter().map(|t| t.flatten_all()?.to_vec1::<f32>()).collect::<candle_core::Result<Params>>();
+                Ok((flat(&adam.m)?, flat(&adam.v)?, adam.step))
+            }
+        }
+    }
+}
+
+fn check_moments(params: &Params, m: &Params) -> Result<()> {
+    if params.len() != m.len() || params.iter().zip(m).any(|(p, q)| p.len() != q.len()) {
+        bail!("the checkpoint's optimiser state does not match the model's parameters");
+    }
+    Ok(())
+}
 
 /// What a training run is asked to do.
 #[derive(Clone, Debug)]
@@ -62,6 +166,7 @@ pub struct TrainOptions {
     /// Score the standard test protocol after every epoch (needs S5).
     pub test_each_epoch: bool,
     pub progress: bool,
+    pub engine: EngineKind,
 }
 
 impl TrainOptions {
@@ -91,6 +196,7 @@ impl TrainOptions {
             actions: ACTIONS.to_vec(),
             test_each_epoch: true,
             progress: true,
+            engine: EngineKind::Native,
         }
     }
 
@@ -128,7 +234,7 @@ pub struct TrainOutcome {
 
 /// Build a batch: inputs (nodes * batch, input_n) row `node * batch + b`, targets
 /// (nodes, batch, seq_len).
-pub fn make_batch(ds: &Dataset, ids: &[u32], config: &ModelConfig, device: &Device) -> candle_core::Result<(Tensor, Tensor)> {
+pub fn make_batch(ds: &Dataset, ids: &[u32], config: &ModelConfig) -> (Vec<f32>, Vec<f32>) {
     let (k, t, n_in, b) = (config.nodes, config.seq_len(), config.input_n, ids.len());
     let mut input = vec![0f32; k * b * n_in];
     let mut target = vec![0f32; k * b * t];
@@ -141,7 +247,7 @@ pub fn make_batch(ds: &Dataset, ids: &[u32], config: &ModelConfig, device: &Devi
             target[(node * b + bi) * t..(node * b + bi + 1) * t].copy_from_slice(row);
         }
     }
-    Ok((Tensor::from_vec(input, (k * b, n_in), device)?, Tensor::from_vec(target, (k, b, t), device)?))
+    (input, target)
 }
 
 /// Mean 3-D error over all frames and windows of a dataset, in eval mode (the reference's
@@ -182,45 +288,40 @@ pub fn validation_error(weights: &ModelWeights, ds: &Dataset) -> Result<f64> {
     Ok(sum / (ds.len() * (k / 3) * t) as f64)
 }
 
-fn save_checkpoint(path: &Path, model: &mut TimGcn, adam: &Adam, state: &TrainState) -> Result<()> {
-    let weights = model.export()?;
-    let mut extra_values: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
-    for (i, (m, v)) in adam.m.iter().zip(&adam.v).enumerate() {
-        extra_values.push((format!("optim.m.{i}"), m.dims().to_vec(), m.flatten_all()?.to_vec1()?));
-        extra_values.push((format!("optim.v.{i}"), v.dims().to_vec(), v.flatten_all()?.to_vec1()?));
+fn save_checkpoint(path: &Path, engine: &Engine, state: &TrainState) -> Result<()> {
+    let weights = engine.export()?;
+    let (m, v, step) = engine.optimizer_state()?;
+    let mut extra: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
+    for (i, (mi, vi)) in m.iter().zip(&v).enumerate() {
+        extra.push((format!("optim.m.{i}"), vec![mi.len()], mi));
+        extra.push((format!("optim.v.{i}"), vec![vi.len()], vi));
     }
-    let extra: Vec<(String, Vec<usize>, &[f32])> = extra_values.iter().map(|(n, s, v)| (n.clone(), s.clone(), v.as_slice())).collect();
     let mut meta = BTreeMap::new();
     meta.insert("train_state".to_string(), serde_json::to_string(state)?);
-    meta.insert("optim_step".to_string(), adam.step.to_string());
+    meta.insert("optim_step".to_string(), step.to_string());
     let bytes = weights.to_safetensors_with(state.step as i64, &extra, meta)?;
     write_atomically(path, &bytes)?;
     Ok(())
 }
 
-fn load_checkpoint(path: &Path, device: &Device) -> Result<(TimGcn, Adam, TrainState)> {
+/// A checkpoint's weights, Adam moments and step, and the run's state.
+pub fn load_checkpoint(path: &Path) -> Result<(ModelWeights, Params, Params, u64, TrainState)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
     let weights = ModelWeights::from_bytes_with(&bytes, &|n| n.starts_with("optim."))
         .with_context(|| format!("loading checkpoint {}", path.display()))?;
     let state: TrainState = serde_json::from_str(
         weights.metadata.get("train_state").context("checkpoint has no train_state metadata: not a training checkpoint")?,
     )?;
-    let model = TimGcn::from_weights(&weights, device)?;
-    let mut adam = Adam::new(model.vars())?;
-    adam.step = weights.metadata.get("optim_step").and_then(|s| s.parse().ok()).unwrap_or(state.step);
+    let step = weights.metadata.get("optim_step").and_then(|s| s.parse().ok()).unwrap_or(state.step);
     let st = safetensors::SafeTensors::deserialize(&bytes)?;
-    for i in 0..adam.m.len() {
-        for (which, dst) in [("m", &mut adam.m[i]), ("v", &mut adam.v[i])] {
-            let name = format!("optim.{which}.{i}");
-            let t = st.tensor(&name).with_context(|| format!("checkpoint lacks {name}"))?;
-            let values: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            if values.len() != dst.elem_count() {
-                bail!("checkpoint tensor {name} has {} values, expected {}", values.len(), dst.elem_count());
-            }
-            *dst = Tensor::from_vec(values, dst.dims(), device)?;
-        }
-    }
-    Ok((model, adam, state))
+    let count = (0..).take_while(|i| st.tensor(&format!("optim.m.{i}")).is_ok()).count();
+    let read = |name: String| -> Result<Vec<f32>> {
+        let t = st.tensor(&name).with_context(|| format!("checkpoint lacks {name}"))?;
+        Ok(t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+    };
+    let m = (0..count).map(|i| read(format!("optim.m.{i}"))).collect::<Result<Params>>()?;
+    let v = (0..count).map(|i| read(format!("optim.v.{i}"))).collect::<Result<Params>>()?;
+    Ok((weights, m, v, step, state))
 }
 
 fn csv_header(output_n: usize, actions: &[&str], frame_ms: u32) -> String {
@@ -235,7 +336,6 @@ fn csv_header(output_n: usize, actions: &[&str], frame_ms: u32) -> String {
 
 /// Run (or continue) training. `stop` ends the run at the next step with a checkpoint.
 pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome> {
-    let device = Device::Cpu;
     let config = ModelConfig::paper(opts.input_n, opts.output_n);
     config.validate()?;
     let seq_len = config.seq_len();
@@ -247,23 +347,21 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
     }
     tracing::info!(train = train_set.len(), validation = val_set.len(), "windows");
 
-    let (mut model, mut adam, mut state) = match &opts.resume {
+    let (mut engine, mut state) = match &opts.resume {
         Some(ckpt) => {
-            let (m, a, s) = load_checkpoint(ckpt, &device)?;
-            if m.config.input_n != opts.input_n || m.config.output_n != opts.output_n {
-                bail!("checkpoint is {} -> {}, asked for {} -> {}", m.config.input_n, m.config.output_n, opts.input_n, opts.output_n);
+            let (w, m, v, step, s) = load_checkpoint(ckpt)?;
+            if w.config.input_n != opts.input_n || w.config.output_n != opts.output_n {
+                bail!("checkpoint is {} -> {}, asked for {} -> {}", w.config.input_n, w.config.output_n, opts.input_n, opts.output_n);
             }
             if s.batch != opts.batch || s.seed != opts.seed {
                 tracing::warn!("resuming with batch {} seed {} (checkpoint: batch {} seed {})", opts.batch, opts.seed, s.batch, s.seed);
             }
             tracing::info!(epoch = s.epoch + 1, position = s.position, samples = s.samples_seen, "resumed from {}", ckpt.display());
-            (m, a, s)
+            (Engine::new(opts.engine, &w, Some(m), Some(v), step)?, s)
         }
         None => {
             let w = model::init_weights(&config, opts.seed);
-            let m = TimGcn::from_weights(&w, &device)?;
-            let a = Adam::new(m.vars())?;
-            (m, a, TrainState { seed: opts.seed, batch: opts.batch, ..Default::default() })
+            (Engine::new(opts.engine, &w, None, None, 0)?, TrainState { seed: opts.seed, batch: opts.batch, ..Default::default() })
         }
     };
     state.batch = opts.batch;
@@ -309,13 +407,9 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
             let ids = &order[state.position..end];
             // The reference skips a final batch of one (BatchNorm needs two samples).
             if ids.len() > 1 {
-                let (x, target) = make_batch(&train_set, ids, &config, &device)?;
-                let masks = model::dropout_masks(&config, ids.len(), opts.dropout, opts.seed, state.step, &device)?;
-                let pred = model.forward(&x, ids.len(), Some(&masks))?;
-                let loss = TimGcn::loss(&pred, &target)?;
-                let grads = loss.backward()?;
-                adam.step(&grads, lr, opts.max_norm)?;
-                last_loss = loss.to_scalar::<f32>()? as f64;
+                let (x, target) = make_batch(&train_set, ids, &config);
+                let masks = model::dropout_mask_values(&config, ids.len(), opts.dropout, opts.seed, state.step);
+                last_loss = engine.step(x, target, ids.len(), masks, lr, opts.max_norm)?;
                 if !last_loss.is_finite() {
                     bail!("training diverged: loss {last_loss} at step {}", state.step);
                 }
@@ -339,18 +433,18 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
                     break;
                 }
                 state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
-                save_checkpoint(&opts.checkpoint, &mut model, &adam, &state)?;
+                save_checkpoint(&opts.checkpoint, &engine, &state)?;
                 tracing::info!(samples = state.samples_seen, "stopped mid-epoch; checkpoint {}", opts.checkpoint.display());
                 break 'epochs;
             }
             if last_checkpoint.elapsed() >= opts.checkpoint_every {
                 state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
-                save_checkpoint(&opts.checkpoint, &mut model, &adam, &state)?;
+                save_checkpoint(&opts.checkpoint, &engine, &state)?;
                 last_checkpoint = Instant::now();
             }
         }
         // End of epoch: validate, test, log, keep the best.
-        let weights = model.export()?;
+        let weights = engine.export()?;
         let v_3d = if val_set.is_empty() { f64::NAN } else { validation_error(&weights, &val_set)? };
         let t_l = state.epoch_loss_sum / state.epoch_loss_count.max(1) as f64;
         state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
@@ -378,13 +472,13 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
         let better = state.best_validation.is_none_or(|b| v_3d < b) || (v_3d.is_nan() && state.best_validation.is_none());
         if better {
             state.best_validation = if v_3d.is_nan() { None } else { Some(v_3d) };
-            export(&model, &opts.out, &state, opts, per_epoch)?;
+            export(&weights, &opts.out, &state, opts, per_epoch)?;
         }
         state.epoch += 1;
         state.position = 0;
         state.epoch_loss_sum = 0.0;
         state.epoch_loss_count = 0;
-        save_checkpoint(&opts.checkpoint, &mut model, &adam, &state)?;
+        save_checkpoint(&opts.checkpoint, &engine, &state)?;
         last_checkpoint = Instant::now();
         if stop.load(Ordering::Relaxed)
             || opts.time_budget.is_some_and(|b| started.elapsed() >= b)
@@ -405,14 +499,15 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
 }
 
 /// Export the model as a weight file with the reference names and a descriptive metadata.
-pub fn export(model: &TimGcn, path: &Path, state: &TrainState, opts: &TrainOptions, train_windows: usize) -> Result<()> {
-    let mut w = model.export()?;
+pub fn export(weights: &ModelWeights, path: &Path, state: &TrainState, opts: &TrainOptions, train_windows: usize) -> Result<()> {
+    let mut w = weights.clone();
     let m = &mut w.metadata;
     m.insert("dataset".into(), "Human3.6M (S1, S6, S7, S8, S9 train; S11 validation)".into());
     m.insert("epochs".into(), format!("{:.3}", state.samples_seen as f64 / train_windows.max(1) as f64));
     m.insert("samples_seen".into(), state.samples_seen.to_string());
     m.insert("batch".into(), opts.batch.to_string());
     m.insert("lr".into(), opts.lr.to_string());
+    m.insert("engine".into(), format!("{:?}", opts.engine).to_lowercase());
     if let Some(v) = state.best_validation {
         m.insert("validation_mm".into(), format!("{v:.3}"));
     }

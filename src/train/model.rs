@@ -318,28 +318,41 @@ pub fn init_weights(config: &ModelConfig, seed: u64) -> ModelWeights {
 }
 
 /// Dropout masks for one step, drawn from a counter-based generator keyed by (seed, step),
-/// so a resumed run draws exactly the masks the uninterrupted run would have.
-pub fn dropout_masks(config: &ModelConfig, batch: usize, p: f32, seed: u64, step: u64, device: &Device) -> Result<Masks> {
+/// so a resumed run draws exactly the masks the uninterrupted run would have. One mask per
+/// tanh inside the blocks, (nodes, batch, F), already scaled by 1 / (1 - p).
+pub fn dropout_mask_values(config: &ModelConfig, batch: usize, p: f32, seed: u64, step: u64) -> Vec<Vec<f32>> {
     let n = config.nodes * batch * config.features();
     let keep = 1.0 / (1.0 - p);
     let mut rng = crate::train::rng::SplitMix64::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step);
     (0..2 * config.blocks)
         .map(|_| {
-            let mut mask = vec![0f32; n];
+            let mut mask = vec![keep; n];
+            if p == 0.0 {
+                return mask;
+            }
             if p == 0.5 {
                 // One random bit per element.
                 for chunk in mask.chunks_mut(64) {
                     let bits = rng.next_u64();
                     for (i, m) in chunk.iter_mut().enumerate() {
-                        *m = if bits >> i & 1 == 1 { keep } else { 0.0 };
+                        if bits >> i & 1 == 0 {
+                            *m = 0.0;
+                        }
                     }
                 }
             } else {
                 for m in mask.iter_mut() {
-                    *m = if rng.next_f32() >= p { keep } else { 0.0 };
+                    if rng.next_f32() < p {
+                        *m = 0.0;
+                    }
                 }
             }
-            Tensor::from_vec(mask, (config.nodes, batch, config.features()), device)
+            mask
         })
         .collect()
+}
+
+/// The same masks as candle tensors.
+pub fn masks_to_tensors(config: &ModelConfig, batch: usize, masks: Vec<Vec<f32>>, device: &Device) -> Result<Masks> {
+    masks.into_iter().map(|m| Tensor::from_vec(m, (config.nodes, batch, config.features()), device)).collect()
 }

@@ -1,0 +1,508 @@
+//! The native training engine: the same model as [`super::model`], with the backward pass
+//! written out by hand over a few large products per layer (through [`crate::linalg`]) and
+//! fused, multi-threaded element-wise passes. The candle model is its oracle: tests check that
+//! both give the same loss and the same gradients.
+//!
+//! Layout as everywhere in posecast: activations node-major, row `node * batch + b`.
+
+use rayon::prelude::*;
+
+use crate::config::ModelConfig;
+use crate::linalg::{matmul, View};
+use crate::weights::{BatchNorm, ConvBank, GcBlock, GraphConv, ModelWeights};
+
+/// Parameters (or gradients, or optimiser moments) as flat vectors, in the trainer's fixed
+/// order: per TIM bank weight and bias; bn1 weight, bias; per block gc1 (weight, att, bias),
+/// gc2 (weight, att, bias), bn1 (weight, bias), bn2 (weight, bias); final weight, bias.
+pub type Params = Vec<Vec<f32>>;
+
+/// Index helpers into [`Params`].
+struct Idx {
+    banks: usize,
+}
+
+impl Idx {
+    fn conv_w(&self, i: usize) -> usize {
+        2 * i
+    }
+    fn conv_b(&self, i: usize) -> usize {
+        2 * i + 1
+    }
+    fn bn0_w(&self) -> usize {
+        2 * self.banks
+    }
+    fn bn0_b(&self) -> usize {
+        2 * self.banks + 1
+    }
+    /// Layer l = 2 * block + (0 for gc1, 1 for gc2).
+    fn gc_w(&self, l: usize) -> usize {
+        self.block(l / 2) + 3 * (l % 2)
+    }
+    fn gc_att(&self, l: usize) -> usize {
+        self.gc_w(l) + 1
+    }
+    fn gc_bias(&self, l: usize) -> usize {
+        self.gc_w(l) + 2
+    }
+    fn bn_w(&self, l: usize) -> usize {
+        self.block(l / 2) + 6 + 2 * (l % 2)
+    }
+    fn bn_b(&self, l: usize) -> usize {
+        self.bn_w(l) + 1
+    }
+    fn block(&self, b: usize) -> usize {
+        2 * self.banks + 2 + 10 * b
+    }
+    fn final_w(&self, blocks: usize) -> usize {
+        self.block(blocks)
+    }
+}
+
+pub fn params_from_weights(w: &ModelWeights) -> Params {
+    let mut p: Params = Vec::new();
+    for b in &w.tim {
+        p.push(b.weight.clone());
+        p.push(b.bias.clone());
+    }
+    p.push(w.bn1.weight.clone());
+    p.push(w.bn1.bias.clone());
+    for b in &w.blocks {
+        for g in [&b.gc1, &b.gc2] {
+            p.extend([g.weight.clone(), g.att.clone(), g.bias.clone()]);
+        }
+        for n in [&b.bn1, &b.bn2] {
+            p.extend([n.weight.clone(), n.bias.clone()]);
+        }
+    }
+    p.push(w.final_weight.clone());
+    p.push(w.final_bias.clone());
+    p
+}
+
+/// Saved activations of one layer for the backward pass.
+#[derive(Default)]
+struct LayerCache {
+    input: Vec<f32>,
+    s: Vec<f32>,
+    xhat: Vec<f32>,
+    invstd: Vec<f32>,
+    act: Vec<f32>,
+}
+
+pub struct NativeModel {
+    pub config: ModelConfig,
+    pub params: Params,
+    /// Running (mean, var) of bn1, then per layer.
+    pub running: Vec<(Vec<f32>, Vec<f32>)>,
+    idx: Idx,
+    threads: usize,
+    // Activations of the last training forward.
+    tim_in: Vec<f32>,
+    bn0: LayerCache,
+    layers: Vec<LayerCache>,
+    h_final: Vec<f32>,
+}
+
+/// Batch statistics of `u` (nodes, batch, F) per (node, feature): returns xhat and 1/std, and
+/// the biased variance (for the running estimate).
+fn bn_train(u: &[f32], k: usize, b: usize, f: usize, eps: f32, xhat: &mut Vec<f32>, invstd: &mut Vec<f32>) -> (Vec<f32>, Vec<f32>) {
+    xhat.resize(u.len(), 0.0);
+    invstd.resize(k * f, 0.0);
+    let mut mean = vec![0f32; k * f];
+    let mut var = vec![0f32; k * f];
+    xhat.par_chunks_mut(b * f)
+        .zip(u.par_chunks(b * f))
+        .zip(invstd.par_chunks_mut(f))
+        .zip(mean.par_chunks_mut(f).zip(var.par_chunks_mut(f)))
+        .for_each(|(((xh, un), inv), (mn, vr))| {
+            for row in un.chunks(f) {
+                for (m, v) in mn.iter_mut().zip(row) {
+                    *m += v;
+                }
+            }
+            mn.iter_mut().for_each(|m| *m /= b as f32);
+            for row in un.chunks(f) {
+                for ((v, x), m) in vr.iter_mut().zip(row).zip(mn.iter()) {
+                    *v += (x - m) * (x - m);
+                }
+            }
+            vr.iter_mut().for_each(|v| *v /= b as f32);
+            for (i, v) in inv.iter_mut().zip(vr.iter()) {
+                *i = 1.0 / (v + eps).sqrt();
+            }
+            for (xr, ur) in xh.chunks_mut(f).zip(un.chunks(f)) {
+                for j in 0..f {
+                    xr[j] = (ur[j] - mn[j]) * inv[j];
+                }
+            }
+        });
+    (mean, var)
+}
+
+impl NativeModel {
+    pub fn new(w: &ModelWeights) -> Self {
+        let mut running = vec![(w.bn1.running_mean.clone(), w.bn1.running_var.clone())];
+        for b in &w.blocks {
+            running.push((b.bn1.running_mean.clone(), b.bn1.running_var.clone()));
+            running.push((b.bn2.running_mean.clone(), b.bn2.running_var.clone()));
+        }
+        NativeModel {
+            idx: Idx { banks: w.config.banks.len() },
+            config: w.config.clone(),
+            params: params_from_weights(w),
+            running,
+            threads: rayon::current_num_threads(),
+            tim_in: Vec::new(),
+            bn0: LayerCache::default(),
+            layers: (0..2 * w.config.blocks).map(|_| LayerCache::default()).collect(),
+            h_final: Vec::new(),
+        }
+    }
+
+    pub fn export(&self) -> ModelWeights {
+        let c = &self.config;
+        let i = &self.idx;
+        let p = &self.params;
+        let bn = |w: usize, r: &(Vec<f32>, Vec<f32>)| BatchNorm {
+            weight: p[w].clone(),
+            bias: p[w + 1].clone(),
+            running_mean: r.0.clone(),
+            running_var: r.1.clone(),
+        };
+        let gc = |l: usize| GraphConv { weight: p[i.gc_w(l)].clone(), att: p[i.gc_att(l)].clone(), bias: p[i.gc_bias(l)].clone() };
+        ModelWeights {
+            config: c.clone(),
+            tim: (0..c.banks.len()).map(|b| ConvBank { weight: p[i.conv_w(b)].clone(), bias: p[i.conv_b(b)].clone() }).collect(),
+            bn1: bn(i.bn0_w(), &self.running[0]),
+            blocks: (0..c.blocks)
+                .map(|b| GcBlock {
+                    gc1: gc(2 * b),
+                    bn1: bn(i.bn_w(2 * b), &self.running[1 + 2 * b]),
+                    gc2: gc(2 * b + 1),
+                    bn2: bn(i.bn_w(2 * b + 1), &self.running[2 + 2 * b]),
+                })
+                .collect(),
+            final_weight: p[i.final_w(c.blocks)].clone(),
+            final_bias: p[i.final_w(c.blocks) + 1].clone(),
+            metadata: Default::default(),
+        }
+    }
+
+    fn update_running(&mut self, which: usize, mean: &[f32], var: &[f32], batch: usize) {
+        let unbias = batch as f32 / (batch as f32 - 1.0).max(1.0);
+        let (rm, rv) = &mut self.running[which];
+        for ((r, m), (q, v)) in rm.iter_mut().zip(mean).zip(rv.iter_mut().zip(var)) {
+            *r = 0.9 * *r + 0.1 * m;
+            *q = 0.9 * *q + 0.1 * v * unbias;
+        }
+    }
+
+    /// Training forward: `x` (nodes * batch, input_n), `masks` one per block tanh (already
+    /// scaled by 1 / keep). Returns the prediction (nodes * batch, seq_len).
+    pub fn forward_train(&mut self, x: &[f32], batch: usize, masks: &[Vec<f32>]) -> Vec<f32> {
+        let c = self.config.clone();
+        let (k, f, t, n_in) = (c.nodes, c.features(), c.seq_len(), c.input_n);
+        let rows = k * batch;
+        let eps = c.bn_eps;
+        let th = self.threads;
+        // TIM features (pre-BN) into tim_in.
+        self.tim_in.resize(rows * f, 0.0);
+        let idx = &self.idx;
+        let params = &self.params;
+        self.tim_in.par_chunks_mut(f).enumerate().for_each(|(r, out)| {
+            let seq = &x[r * n_in..(r + 1) * n_in];
+            out[..c.raw_frames].copy_from_slice(&seq[n_in - c.raw_frames..]);
+            let mut o = c.raw_frames;
+            for (bi, bank) in c.banks.iter().enumerate() {
+                let (w, bias) = (&params[idx.conv_w(bi)], &params[idx.conv_b(bi)]);
+                let win = &seq[n_in - bank.observed_frames..];
+                for fi in 0..bank.filters {
+                    let taps = &w[fi * bank.kernel_size..(fi + 1) * bank.kernel_size];
+                    for p in 0..bank.positions() {
+                        out[o] = bias[fi] + taps.iter().zip(&win[p..]).map(|(a, b)| a * b).sum::<f32>();
+                        o += 1;
+                    }
+                }
+            }
+        });
+        let (mean, var) = bn_train(&self.tim_in, k, batch, f, eps, &mut self.bn0.xhat, &mut self.bn0.invstd);
+        self.update_running(0, &mean, &var, batch);
+        let mut h = vec![0f32; rows * f];
+        affine_tanh(&mut h, &self.bn0.xhat, &self.params[self.idx.bn0_w()], &self.params[self.idx.bn0_b()], k, batch, f);
+        self.bn0.act = h.clone();
+
+        let mut block_input = h;
+        let mut cur = block_input.clone();
+        for l in 0..2 * c.blocks {
+            let mut cache = std::mem::take(&mut self.layers[l]);
+            cache.input = cur;
+            cache.s.resize(rows * f, 0.0);
+            matmul(&mut cache.s, View::new(&cache.input, rows, f), View::new(&self.params[self.idx.gc_w(l)], f, f), false, th);
+            let mut u = vec![0f32; rows * f];
+            matmul(&mut u, View::new(&self.params[self.idx.gc_att(l)], k, k), View::new(&cache.s, k, batch * f), false, th);
+            let bias = &self.params[self.idx.gc_bias(l)];
+            u.par_chunks_mut(f).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b));
+            let (mean, var) = bn_train(&u, k, batch, f, eps, &mut cache.xhat, &mut cache.invstd);
+            self.update_running(1 + l, &mean, &var, batch);
+            let mut act = u;
+            affine_tanh(&mut act, &cache.xhat, &self.params[self.idx.bn_w(l)], &self.params[self.idx.bn_b(l)], k, batch, f);
+            let mut out: Vec<f32> = act.par_iter().zip(masks[l].par_iter()).map(|(a, m)| a * m).collect();
+            cache.act = act;
+            if l % 2 == 1 {
+                out.par_iter_mut().zip(block_input.par_iter()).for_each(|(o, x)| *o += x);
+                block_input = out.clone();
+            }
+            cur = out;
+            self.layers[l] = cache;
+        }
+        self.h_final = cur;
+        let fw = self.idx.final_w(c.blocks);
+        let mut z = vec![0f32; rows * t];
+        matmul(&mut z, View::new(&self.h_final, rows, f), View::new(&self.params[fw], t, f).t(), false, th);
+        let fb = &self.params[fw + 1];
+        z.par_chunks_mut(t).enumerate().for_each(|(r, row)| {
+            let last = x[r * n_in + n_in - 1];
+            row.iter_mut().zip(fb).for_each(|(v, b)| *v += b + last);
+        });
+        z
+    }
+
+    /// Loss (mean 3-D distance) of `pred` against `target`, both (nodes * batch, seq_len), and
+    /// its gradient with respect to `pred`.
+    pub fn loss(&self, pred: &[f32], target: &[f32], batch: usize) -> (f64, Vec<f32>) {
+        let (k, t) = (self.config.nodes, self.config.seq_len());
+        let joints = k / 3;
+        let n = (joints * batch * t) as f64;
+        let mut grad = vec![0f32; pred.len()];
+        let mut total = 0f64;
+        for j in 0..joints {
+            for b in 0..batch {
+                for f in 0..t {
+                    let i = |a: usize| ((3 * j + a) * batch + b) * t + f;
+                    let d = [pred[i(0)] - target[i(0)], pred[i(1)] - target[i(1)], pred[i(2)] - target[i(2)]];
+                    let norm = ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) as f64 + 1e-12).sqrt();
+                    total += norm;
+                    for a in 0..3 {
+                        grad[i(a)] = (d[a] as f64 / norm / n) as f32;
+                    }
+                }
+            }
+        }
+        (total / n, grad)
+    }
+
+    /// Backward pass from d(loss)/d(pred); returns gradients in [`Params`] order.
+    pub fn backward(&self, x: &[f32], batch: usize, dpred: &[f32], masks: &[Vec<f32>]) -> Params {
+        let c = &self.config;
+        let (k, f, t, n_in) = (c.nodes, c.features(), c.seq_len(), c.input_n);
+        let rows = k * batch;
+        let th = self.threads;
+        let mut g: Params = self.params.iter().map(|p| vec![0f32; p.len()]).collect();
+        let fw = self.idx.final_w(c.blocks);
+        // Final layer.
+        matmul(&mut g[fw], View::new(dpred, rows, t).t(), View::new(&self.h_final, rows, f), false, th);
+        for row in dpred.chunks(t) {
+            for (gb, d) in g[fw + 1].iter_mut().zip(row) {
+                *gb += d;
+            }
+        }
+        let mut dh = vec![0f32; rows * f];
+        matmul(&mut dh, View::new(dpred, rows, t), View::new(&self.params[fw], t, f), false, th);
+
+        // Blocks in reverse. `dh` is the gradient at the block's output.
+        for blk in (0..c.blocks).rev() {
+            let residual = dh.clone();
+            let d1 = self.layer_backward(2 * blk + 1, &dh, batch, masks, &mut g);
+            let mut d0 = self.layer_backward(2 * blk, &d1, batch, masks, &mut g);
+            d0.par_iter_mut().zip(residual.par_iter()).for_each(|(a, b)| *a += b);
+            dh = d0;
+        }
+
+        // First BatchNorm + tanh, then the TIM.
+        let (gw, gb) = (self.idx.bn0_w(), self.idx.bn0_b());
+        let mut dgamma = vec![0f32; k * f];
+        let mut dbeta = vec![0f32; k * f];
+        let du = bn_tanh_backward(
+            &dh,
+            None,
+            &self.bn0.act,
+            &self.bn0.xhat,
+            &self.bn0.invstd,
+            &self.params[gw],
+            &mut dgamma,
+            &mut dbeta,
+            k,
+            batch,
+            f,
+        );
+        g[gw] = dgamma;
+        g[gb] = dbeta;
+        for (r, drow) in du.chunks(f).enumerate() {
+            let seq = &x[r * n_in..(r + 1) * n_in];
+            let mut o = c.raw_frames;
+            for (bi, bank) in c.banks.iter().enumerate() {
+                let win = &seq[n_in - bank.observed_frames..];
+                let (wi, bidx) = (self.idx.conv_w(bi), self.idx.conv_b(bi));
+                for fi in 0..bank.filters {
+                    for p in 0..bank.positions() {
+                        let d = drow[o];
+                        g[bidx][fi] += d;
+                        for j in 0..bank.kernel_size {
+                            g[wi][fi * bank.kernel_size + j] += d * win[p + j];
+                        }
+                        o += 1;
+                    }
+                }
+            }
+        }
+        g
+    }
+
+    /// Backward through layer l (gc, BatchNorm, tanh, dropout) given the gradient at its
+    /// (masked) output; accumulates parameter gradients and returns the input gradient.
+    fn layer_backward(&self, l: usize, dout: &[f32], batch: usize, masks: &[Vec<f32>], g: &mut Params) -> Vec<f32> {
+        let c = &self.config;
+        let (k, f) = (c.nodes, c.features());
+        let rows = k * batch;
+        let th = self.threads;
+        let cache = &self.layers[l];
+        let (bw, bb) = (self.idx.bn_w(l), self.idx.bn_b(l));
+        let mut dgamma = vec![0f32; k * f];
+        let mut dbeta = vec![0f32; k * f];
+        let du = bn_tanh_backward(
+            dout,
+            Some(&masks[l]),
+            &cache.act,
+            &cache.xhat,
+            &cache.invstd,
+            &self.params[bw],
+            &mut dgamma,
+            &mut dbeta,
+            k,
+            batch,
+            f,
+        );
+        g[bw] = dgamma;
+        g[bb] = dbeta;
+        let gbias = self.idx.gc_bias(l);
+        for row in du.chunks(f) {
+            for (gv, d) in g[gbias].iter_mut().zip(row) {
+                *gv += d;
+            }
+        }
+        // u = A @ s (s viewed (K, B*F)): dA = du @ s^T, ds = A^T @ du.
+        matmul(&mut g[self.idx.gc_att(l)], View::new(&du, k, batch * f), View::new(&cache.s, k, batch * f).t(), false, th);
+        let mut ds = vec![0f32; rows * f];
+        matmul(&mut ds, View::new(&self.params[self.idx.gc_att(l)], k, k).t(), View::new(&du, k, batch * f), false, th);
+        // s = X @ W: dW = X^T @ ds, dX = ds @ W^T.
+        matmul(&mut g[self.idx.gc_w(l)], View::new(&cache.input, rows, f).t(), View::new(&ds, rows, f), false, th);
+        let mut dx = vec![0f32; rows * f];
+        matmul(&mut dx, View::new(&ds, rows, f), View::new(&self.params[self.idx.gc_w(l)], f, f).t(), false, th);
+        dx
+    }
+}
+
+/// `out = tanh(xhat * gamma + beta)` with gamma, beta per (node, feature).
+fn affine_tanh(out: &mut [f32], xhat: &[f32], gamma: &[f32], beta: &[f32], _k: usize, b: usize, f: usize) {
+    out.par_chunks_mut(b * f).zip(xhat.par_chunks(b * f)).enumerate().for_each(|(node, (on, xn))| {
+        let (gm, bt) = (&gamma[node * f..(node + 1) * f], &beta[node * f..(node + 1) * f]);
+        for (orow, xrow) in on.chunks_mut(f).zip(xn.chunks(f)) {
+            for j in 0..f {
+                orow[j] = crate::cpu::fast_tanh(xrow[j] * gm[j] + bt[j]);
+            }
+        }
+    });
+}
+
+/// Backward through (dropout mask) <- tanh <- affine <- batch normalisation; returns the
+/// gradient at the normalisation's input and fills d(gamma), d(beta).
+#[allow(clippy::too_many_arguments)]
+fn bn_tanh_backward(
+    dout: &[f32],
+    mask: Option<&[f32]>,
+    act: &[f32],
+    xhat: &[f32],
+    invstd: &[f32],
+    gamma: &[f32],
+    dgamma: &mut [f32],
+    dbeta: &mut [f32],
+    _k: usize,
+    b: usize,
+    f: usize,
+) -> Vec<f32> {
+    let mut du = vec![0f32; dout.len()];
+    let bf = b as f32;
+    du.par_chunks_mut(b * f)
+        .zip(dgamma.par_chunks_mut(f).zip(dbeta.par_chunks_mut(f)))
+        .enumerate()
+        .for_each(|(node, (dun, (dg, db)))| {
+            let span = node * b * f..(node + 1) * b * f;
+            let (dn, an, xn) = (&dout[span.clone()], &act[span.clone()], &xhat[span.clone()]);
+            let mn = mask.map(|m| &m[span]);
+            let (gm, inv) = (&gamma[node * f..(node + 1) * f], &invstd[node * f..(node + 1) * f]);
+            // dy = dout * mask * (1 - a^2), kept in `dun` for now.
+            for i in 0..b * f {
+                let m = mn.map_or(1.0, |m| m[i]);
+                dun[i] = dn[i] * m * (1.0 - an[i] * an[i]);
+            }
+            let mut sum_dxhat = vec![0f32; f];
+            let mut sum_dxhat_x = vec![0f32; f];
+            for (drow, xrow) in dun.chunks(f).zip(xn.chunks(f)) {
+                for j in 0..f {
+                    dg[j] += drow[j] * xrow[j];
+                    db[j] += drow[j];
+                    let dxh = drow[j] * gm[j];
+                    sum_dxhat[j] += dxh;
+                    sum_dxhat_x[j] += dxh * xrow[j];
+                }
+            }
+            for (drow, xrow) in dun.chunks_mut(f).zip(xn.chunks(f)) {
+                for j in 0..f {
+                    let dxh = drow[j] * gm[j];
+                    drow[j] = inv[j] * (dxh - sum_dxhat[j] / bf - xrow[j] * sum_dxhat_x[j] / bf);
+                }
+            }
+        });
+    du
+}
+
+/// Adam on flat vectors, with clipping to a total gradient norm (as `clip_grad_norm_`).
+pub struct NativeAdam {
+    pub m: Params,
+    pub v: Params,
+    pub step: u64,
+}
+
+impl NativeAdam {
+    pub fn new(params: &Params) -> Self {
+        let zeros: Params = params.iter().map(|p| vec![0f32; p.len()]).collect();
+        NativeAdam { m: zeros.clone(), v: zeros, step: 0 }
+    }
+
+    pub fn step(&mut self, params: &mut Params, grads: &mut Params, lr: f64, max_norm: Option<f64>) -> f64 {
+        let total: f64 = grads.iter().flat_map(|g| g.iter()).map(|v| (*v as f64) * (*v as f64)).sum();
+        let norm = total.sqrt();
+        if let Some(max) = max_norm {
+            let scale = (max / (norm + 1e-6)).min(1.0);
+            if scale < 1.0 && norm.is_finite() {
+                grads.iter_mut().flat_map(|g| g.iter_mut()).for_each(|v| *v *= scale as f32);
+            }
+        }
+        self.step += 1;
+        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+        let bc1 = 1.0 - 0.9f64.powi(self.step as i32);
+        let bc2 = 1.0 - 0.999f64.powi(self.step as i32);
+        let step_size = (lr / bc1) as f32;
+        let bc2_sqrt = bc2.sqrt() as f32;
+        params.par_iter_mut().zip(grads.par_iter()).zip(self.m.par_iter_mut().zip(self.v.par_iter_mut())).for_each(
+            |((p, g), (m, v))| {
+                for i in 0..p.len() {
+                    m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                    v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                    p[i] -= step_size * m[i] / (v[i].sqrt() / bc2_sqrt + eps);
+                }
+            },
+        );
+        norm
+    }
+}
