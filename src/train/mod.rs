@@ -382,6 +382,7 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
     let started = Instant::now();
     let elapsed_before = state.elapsed_s;
     let mut last_checkpoint = Instant::now();
+    let mut last_report = Instant::now();
     let samples_at_start = state.samples_seen;
     let mut last_loss = f64::NAN;
     let mut stopped_early = false;
@@ -436,6 +437,19 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
                 save_checkpoint(&opts.checkpoint, &engine, &state)?;
                 tracing::info!(samples = state.samples_seen, "stopped mid-epoch; checkpoint {}", opts.checkpoint.display());
                 break 'epochs;
+            }
+            if !opts.progress && last_report.elapsed() >= Duration::from_secs(60) {
+                let rate = (state.samples_seen - samples_at_start) as f64 / secs.max(1e-9);
+                let eta_min = (per_epoch - state.position) as f64 / rate.max(1e-9) / 60.0;
+                tracing::info!(
+                    epoch = state.epoch + 1,
+                    position = state.position,
+                    loss = format!("{last_loss:.2}"),
+                    samples_per_s = format!("{rate:.1}"),
+                    epoch_eta_min = format!("{eta_min:.0}"),
+                    "training"
+                );
+                last_report = Instant::now();
             }
             if last_checkpoint.elapsed() >= opts.checkpoint_every {
                 state.elapsed_s = elapsed_before + started.elapsed().as_secs_f64();
