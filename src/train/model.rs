@@ -85,8 +85,8 @@ impl Norm {
             let centered = x.broadcast_sub(&mean)?;
             let var = centered.sqr()?.mean_keepdim(1)?;
             let unbiased = (var.detach() * (b as f64 / (b as f64 - 1.0).max(1.0)))?;
-            self.running_mean = ((&self.running_mean * 0.9)? + (mean.detach() * 0.1)?)?;
-            self.running_var = ((&self.running_var * 0.9)? + (unbiased * 0.1)?)?;
+            self.running_mean = ((&self.running_mean * 0.9)? + (mean.detach() * 0.1)?)?.detach();
+            self.running_var = ((&self.running_var * 0.9)? + (unbiased * 0.1)?)?.detach();
             let inv = (var + eps)?.sqrt()?.recip()?;
             return centered.broadcast_mul(&inv)?.broadcast_mul(self.weight.as_tensor())?.broadcast_add(self.bias.as_tensor());
         } else {

@@ -28,7 +28,9 @@ impl Adam {
             .vars
             .iter()
             .map(|v| match grads.get(v.as_tensor()) {
-                Some(g) => Ok(g.clone()),
+                // Detached: a gradient still linked to the step's graph would keep every
+                // earlier step's graph alive through the moments.
+                Some(g) => Ok(g.detach()),
                 None => v.as_tensor().zeros_like(),
             })
             .collect::<Result<_>>()?;
@@ -46,8 +48,8 @@ impl Adam {
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
         for (i, var) in self.vars.iter().enumerate() {
             let g = if scale < 1.0 { (&gs[i] * scale)? } else { gs[i].clone() };
-            self.m[i] = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
-            self.v[i] = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            self.m[i] = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?.detach();
+            self.v[i] = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?.detach();
             let denom = ((self.v[i].sqrt()? / bc2.sqrt())? + self.eps)?;
             let update = ((&self.m[i] / denom)? * (lr / bc1))?;
             var.set(&(var.as_tensor() - update)?)?;
