@@ -53,18 +53,28 @@ pub fn check_input(config: &ModelConfig, input: &[f32], batch: usize) -> Result<
 }
 
 /// Open the backend a command asked for. `adapter` picks a GPU adapter by a substring of its
-/// name. `Auto` takes a hardware GPU when there is one and the CPU otherwise.
+/// name (case-insensitive). `Gpu` takes the best hardware adapter, else a software one
+/// (llvmpipe); `Auto` takes a hardware GPU when there is one and the CPU otherwise.
 pub fn open(
     weights: &crate::weights::ModelWeights,
     kind: BackendKind,
     adapter: Option<&str>,
 ) -> Result<Box<dyn Backend>, BackendError> {
+    use crate::gpu::{GpuBackend, GpuOptions};
+    let options = |allow_software| GpuOptions { adapter: adapter.map(str::to_string), allow_software, max_batch_per_pass: None };
     match kind {
         BackendKind::Cpu => Ok(Box::new(crate::cpu::CpuBackend::new(weights))),
-        BackendKind::Auto => {
-            let _ = adapter;
-            Ok(Box::new(crate::cpu::CpuBackend::new(weights)))
-        }
-        BackendKind::Gpu => Err(BackendError::NoAdapter(": the GPU backend is not built yet".into())),
+        BackendKind::Gpu => Ok(Box::new(GpuBackend::new(weights, &options(true))?)),
+        BackendKind::Auto => match GpuBackend::new(weights, &options(false)) {
+            Ok(gpu) => Ok(Box::new(gpu)),
+            Err(BackendError::NoAdapter(why)) => {
+                tracing::info!("auto: no hardware GPU adapter{why}; using the CPU backend");
+                Ok(Box::new(crate::cpu::CpuBackend::new(weights)))
+            }
+            Err(e) => {
+                tracing::warn!("auto: the GPU backend did not start ({e}); using the CPU backend");
+                Ok(Box::new(crate::cpu::CpuBackend::new(weights)))
+            }
+        },
     }
 }

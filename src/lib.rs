@@ -2,7 +2,8 @@
 //!
 //! - [`data`]: Human3.6M files, forward kinematics, training windows and test protocols.
 //! - [`config`], [`weights`]: the model's shapes and its safetensors weights.
-//! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference.
+//! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference,
+//!   [`gpu`] the WGSL/wgpu backend.
 //! - [`forecast`]: the request/response shared by `posecast predict` and the server.
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity.
 
@@ -13,9 +14,11 @@ pub mod cpu;
 pub mod data;
 pub mod eval;
 pub mod forecast;
+pub mod gpu;
 pub mod weights;
 
 pub use backend::{Backend, BackendError, BackendKind};
 pub use config::ModelConfig;
 pub use cpu::CpuBackend;
+pub use gpu::{GpuBackend, GpuOptions};
 pub use weights::ModelWeights;

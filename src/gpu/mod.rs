@@ -1,0 +1,556 @@
+//! The GPU backend: the TIM-GCN forward as WGSL compute kernels through wgpu.
+//!
+//! One forward of a batch (or of each slice of a batch too large for one pass) is one queue
+//! submission: copy the input in, the TIM + BatchNorm + tanh kernel, two tiled matmuls per graph
+//! convolution (`X @ W`, then `A @ S` with bias, BatchNorm, tanh and, for the second layer of a
+//! block, the residual fused in), the final linear layer with the last observed frame, copy
+//! the output out. Activations use the CPU backend's node-major layout `h[k][b][f]`, so
+//! `X @ W` is one (nodes * batch, F) x (F, F) product and `A @ S` one (nodes, nodes) x
+//! (nodes, batch * F) product; they never leave the GPU. Weights are uploaded once at load.
+//! Activation, upload and readback buffers, bind groups and uniforms are kept between calls and
+//! rebuilt only when a larger batch arrives.
+//!
+//! A batch larger than the adapter's limits allow in one pass (storage binding size, buffer
+//! size, workgroups per dimension, 32-bit indices) or than `max_batch_per_pass` is split into
+//! several passes; see [`GpuBackend::max_batch_per_pass`].
+
+pub mod adapter;
+mod context;
+
+use std::num::NonZeroU64;
+use std::sync::{Arc, Mutex, PoisonError};
+
+use wgpu::util::DeviceExt;
+use wgpu::{BindGroup, Buffer, BufferUsages};
+
+pub use context::GpuContext;
+use context::{FINAL_TILE, MATMUL_BN, MATMUL_TM, TIM_WG};
+
+use crate::backend::{check_input, Backend, BackendError};
+use crate::config::ModelConfig;
+use crate::weights::ModelWeights;
+
+/// The largest batch one pass takes unless `GpuOptions::max_batch_per_pass` or the adapter's
+/// limits say otherwise: past this the GPU is saturated and bigger passes only cost memory.
+pub const DEFAULT_MAX_BATCH_PER_PASS: usize = 4096;
+
+/// How to open the GPU backend.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Split batches into passes of at most this many sequences (the adapter's limits may
+    /// lower it further). `None`: [`DEFAULT_MAX_BATCH_PER_PASS`].
+    pub max_batch_per_pass: Option<usize>,
+    /// Pick the adapter whose name contains this (case-insensitive).
+    pub adapter: Option<String>,
+    /// Accept a software adapter (llvmpipe, SwiftShader, ...).
+    pub allow_software: bool,
+}
+
+/// Uniform slots, one per kind of dispatch (each 32 bytes at an aligned offset).
+const SLOT_TIM: u64 = 0;
+const SLOT_XW: u64 = 1;
+const SLOT_ADJ_TANH: u64 = 2;
+const SLOT_ADJ_RESIDUAL: u64 = 3;
+const SLOT_FINAL: u64 = 4;
+const SLOTS: u64 = 5;
+const PARAMS_BYTES: u64 = 32;
+
+struct LayerBuffers {
+    weight: Buffer,
+    att: Buffer,
+    scale: Buffer,
+    shift: Buffer,
+}
+
+/// Everything uploaded at load.
+struct Weights {
+    feats: Buffer,
+    taps: Buffer,
+    bn0_scale: Buffer,
+    bn0_shift: Buffer,
+    layers: Vec<LayerBuffers>,
+    final_weight: Buffer,
+    final_bias: Buffer,
+    params: Buffer,
+    params_stride: u64,
+}
+
+/// Buffers and bind groups sized for `capacity` sequences.
+struct Activations {
+    capacity: usize,
+    input: Buffer,
+    /// h, s, y (rows x F each): used only through the bind groups, owned here.
+    _hidden: [Buffer; 3],
+    out: Buffer,
+    /// MAP_WRITE staging for the input, kept mapped between calls.
+    upload: Buffer,
+    upload_mapped: bool,
+    /// MAP_READ staging for the output.
+    readback: Buffer,
+    tim_bg: BindGroup,
+    /// Per layer: the `X @ W` and the `A @ S` bind groups.
+    layer_bgs: Vec<[BindGroup; 2]>,
+    final_bg: BindGroup,
+}
+
+#[derive(Default)]
+struct State {
+    acts: Option<Activations>,
+    /// Batch the uniforms were last written for (0: not yet).
+    params_batch: usize,
+    /// Outcome of the last map_async callbacks: readback, upload.
+    read_done: Arc<Mutex<Option<bool>>>,
+    upload_done: Arc<Mutex<Option<bool>>>,
+}
+
+pub struct GpuBackend {
+    ctx: Arc<GpuContext>,
+    config: ModelConfig,
+    max_batch_per_pass: usize,
+    weights: Weights,
+    state: Mutex<State>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params8([u32; 8]);
+
+fn u32_of(v: usize, what: &str) -> Result<u32, BackendError> {
+    u32::try_from(v).map_err(|_| BackendError::Device(format!("{what} = {v} does not fit the kernels' 32-bit indices")))
+}
+
+/// Wait for queued work with wgpu's own blocking poll (no timeout: a hung device surfaces
+/// as device lost).
+fn wait(device: &wgpu::Device, index: Option<wgpu::SubmissionIndex>) -> Result<(), BackendError> {
+    device
+        .poll(wgpu::PollType::Wait { submission_index: index, timeout: None })
+        .map(|_| ())
+        .map_err(|e| BackendError::Device(format!("waiting for the GPU: {e}")))
+}
+
+/// Run `f` inside out-of-memory and validation error scopes.
+fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result<T, BackendError> {
+    let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let value = f();
+    let v = pollster::block_on(validation.pop());
+    let o = pollster::block_on(oom.pop());
+    if let Some(e) = o {
+        return Err(BackendError::OutOfMemory(format!("{what}: {e}")));
+    }
+    if let Some(e) = v {
+        return Err(BackendError::Device(format!("{what}: {e}")));
+    }
+    Ok(value)
+}
+
+/// Index into [`MATMUL_TM`] for a product with `m` rows: 4 rows per thread for long products,
+/// else the variant that pads `m` least (ties to more rows per thread).
+fn matmul_variant(m: usize) -> usize {
+    if m >= 256 {
+        return MATMUL_TM.len() - 1;
+    }
+    let padded = |i: usize| m.div_ceil(16 * MATMUL_TM[i] as usize) * 16 * MATMUL_TM[i] as usize;
+    (0..MATMUL_TM.len()).rev().min_by_key(|&i| padded(i)).unwrap_or(0)
+}
+
+/// A 1-D count of workgroups as a 2-D grid within the per-dimension limit.
+fn grid(groups: u32, max_dim: u32) -> (u32, u32) {
+    let x = groups.clamp(1, max_dim.max(1));
+    (x, groups.div_ceil(x).max(1))
+}
+
+/// The most sequences one pass can take on an adapter with these limits.
+pub fn pass_limit(c: &ModelConfig, l: &wgpu::Limits, requested: Option<usize>) -> Result<usize, BackendError> {
+    let (k, f, t, n_in) = (c.nodes as u64, c.features() as u64, c.seq_len() as u64, c.input_n as u64);
+    let widest = f.max(t).max(n_in);
+    let binding = l.max_storage_buffer_binding_size.min(l.max_buffer_size);
+    // Weights that must fit one binding each.
+    let largest_weight = 4 * (f * f).max(k * k).max(k * f).max(t * f);
+    if largest_weight > binding {
+        return Err(BackendError::Device(format!(
+            "a weight tensor takes {largest_weight} bytes, more than this adapter binds ({binding})"
+        )));
+    }
+    let d = l.max_compute_workgroups_per_dimension as u64;
+    let limits = [
+        binding / (4 * k * widest),                // the largest activation buffer
+        (u32::MAX as u64) / (k * widest),          // flat u32 element indices
+        16 * d / k,                                // rows / 16 workgroups (X @ W, final layer)
+        MATMUL_BN as u64 * d / f,                  // batch * F / 64 workgroups (A @ S)
+        requested.unwrap_or(DEFAULT_MAX_BATCH_PER_PASS).max(1) as u64,
+    ];
+    let n = limits.iter().copied().min().unwrap_or(0);
+    if n == 0 {
+        return Err(BackendError::Device(format!(
+            "one sequence of this model exceeds the adapter's limits (binding {binding} bytes, {d} workgroups per dimension)"
+        )));
+    }
+    Ok(n as usize)
+}
+
+impl GpuBackend {
+    /// Open a device as `opts` says and upload the model.
+    pub fn new(weights: &ModelWeights, opts: &GpuOptions) -> Result<Self, BackendError> {
+        let ctx = GpuContext::new(opts)?;
+        Self::with_context(ctx, weights, opts)
+    }
+
+    /// Upload the model to an existing device (several models can share one).
+    pub fn with_context(ctx: Arc<GpuContext>, weights: &ModelWeights, opts: &GpuOptions) -> Result<Self, BackendError> {
+        let c = weights.config.clone();
+        c.validate().map_err(|e| BackendError::Device(e.to_string()))?;
+        let max_batch_per_pass = pass_limit(&c, &ctx.limits, opts.max_batch_per_pass)?;
+        if let Some(req) = opts.max_batch_per_pass {
+            if req > max_batch_per_pass {
+                tracing::info!(requested = req, max_batch_per_pass, "adapter limits lower the batch per pass");
+            }
+        }
+        let uploaded = scoped(&ctx.device, "uploading the weights", || upload_weights(&ctx, weights))??;
+        tracing::debug!(max_batch_per_pass, model = %c.name, "model on the GPU");
+        Ok(GpuBackend { ctx, config: c, max_batch_per_pass, weights: uploaded, state: Mutex::new(State::default()) })
+    }
+
+    /// Sequences per pass: larger batches are split into several submissions.
+    pub fn max_batch_per_pass(&self) -> usize {
+        self.max_batch_per_pass
+    }
+
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Make sure the buffers hold `batch` sequences: grow (to the next power of two, within
+    /// the pass limit) only when a larger batch than ever before arrives.
+    fn ensure_capacity(&self, st: &mut State, batch: usize) -> Result<(), BackendError> {
+        if st.acts.as_ref().is_some_and(|a| a.capacity >= batch) {
+            return Ok(());
+        }
+        let capacity = batch.next_power_of_two().min(self.max_batch_per_pass).max(batch);
+        // Free the old buffers first, to lower the peak.
+        st.acts = None;
+        st.params_batch = 0;
+        let acts = scoped(&self.ctx.device, "allocating activation buffers", || self.create_activations(capacity))?;
+        tracing::debug!(capacity, "GPU activation buffers allocated");
+        st.acts = Some(acts);
+        Ok(())
+    }
+
+    fn create_activations(&self, capacity: usize) -> Activations {
+        let c = &self.config;
+        let (k, f, t, n_in) = (c.nodes as u64, c.features() as u64, c.seq_len() as u64, c.input_n as u64);
+        let cap = capacity as u64;
+        let device = &self.ctx.device;
+        let buffer = |label: &str, floats: u64, usage: BufferUsages, mapped: bool| {
+            device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size: 4 * floats, usage, mapped_at_creation: mapped })
+        };
+        let act = BufferUsages::STORAGE;
+        let input = buffer("input", cap * k * n_in, BufferUsages::STORAGE | BufferUsages::COPY_DST, false);
+        let h = buffer("h", cap * k * f, act, false);
+        let s = buffer("s", cap * k * f, act, false);
+        let y = buffer("y", cap * k * f, act, false);
+        let out = buffer("out", cap * k * t, BufferUsages::STORAGE | BufferUsages::COPY_SRC, false);
+        let upload = buffer("upload", cap * k * n_in, BufferUsages::MAP_WRITE | BufferUsages::COPY_SRC, true);
+        let readback = buffer("readback", cap * k * t, BufferUsages::MAP_READ | BufferUsages::COPY_DST, false);
+
+        let w = &self.weights;
+        let kern = &self.ctx.kernels;
+        let params = |slot: u64| {
+            wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &w.params,
+                offset: slot * w.params_stride,
+                size: NonZeroU64::new(PARAMS_BYTES),
+            })
+        };
+        let bind = |label: &str, layout: &wgpu::BindGroupLayout, buffers: &[&Buffer], slot: u64| {
+            let mut entries: Vec<wgpu::BindGroupEntry> = buffers
+                .iter()
+                .enumerate()
+                .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() })
+                .collect();
+            entries.push(wgpu::BindGroupEntry { binding: buffers.len() as u32, resource: params(slot) });
+            device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(label), layout, entries: &entries })
+        };
+        let tim_bg = bind("tim", &kern.tim_layout, &[&input, &w.feats, &w.taps, &w.bn0_scale, &w.bn0_shift, &h], SLOT_TIM);
+        let layer_bgs = w
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                // gc1 reads the block input h and leaves tanh(...) in y; gc2 reads y and adds
+                // its tanh(...) to h (the residual).
+                let second = i % 2 == 1;
+                let (src, slot) = if second { (&y, SLOT_ADJ_RESIDUAL) } else { (&h, SLOT_ADJ_TANH) };
+                let dst = if second { &h } else { &y };
+                [
+                    bind("x@w", &kern.matmul_layout, &[src, &l.weight, &s, &l.scale, &l.shift], SLOT_XW),
+                    bind("a@s", &kern.matmul_layout, &[&l.att, &s, dst, &l.scale, &l.shift], slot),
+                ]
+            })
+            .collect();
+        let final_bg =
+            bind("final", &kern.final_layout, &[&h, &w.final_weight, &w.final_bias, &input, &out], SLOT_FINAL);
+        Activations { capacity, input, _hidden: [h, s, y], out, upload, upload_mapped: true, readback, tim_bg, layer_bgs, final_bg }
+    }
+
+    /// The uniforms of every dispatch, for `batch` sequences.
+    fn write_params(&self, batch: usize) -> Result<(), BackendError> {
+        let c = &self.config;
+        let (k, f, t, n_in) = (c.nodes, c.features(), c.seq_len(), c.input_n);
+        let rows = k * batch;
+        let u = |v: usize| u32_of(v, "a kernel size");
+        let tim = [u(batch)?, u(k)?, u(n_in)?, u(f)?, u(rows * f)?, 0, 0, 0];
+        let xw = [u(rows)?, u(f)?, u(f)?, u(f)?, u(f)?, u(f)?, 0, u(f)?];
+        let (bf, k32, f32_) = (u(batch * f)?, u(k)?, u(f)?);
+        let adj = |mode| [k32, bf, k32, k32, bf, bf, mode, f32_];
+        let fin = [u(rows)?, u(t)?, u(f)?, u(batch)?, u(k)?, u(n_in)?, 0, 0];
+        let stride = self.weights.params_stride as usize;
+        let mut bytes = vec![0u8; stride * SLOTS as usize];
+        for (slot, p) in [(SLOT_TIM, tim), (SLOT_XW, xw), (SLOT_ADJ_TANH, adj(1)), (SLOT_ADJ_RESIDUAL, adj(2)), (SLOT_FINAL, fin)] {
+            let at = slot as usize * stride;
+            bytes[at..at + PARAMS_BYTES as usize].copy_from_slice(bytemuck::bytes_of(&Params8(p)));
+        }
+        self.ctx.queue.write_buffer(&self.weights.params, 0, &bytes);
+        Ok(())
+    }
+
+    /// One submission: `batch` sequences (at most the pass limit), output appended to `out`.
+    fn pass(&self, st: &mut State, input: &[f32], batch: usize, out: &mut Vec<f32>) -> Result<(), BackendError> {
+        let ctx = &*self.ctx;
+        let device = &ctx.device;
+        let c = &self.config;
+        let (k, f, t) = (c.nodes, c.features(), c.seq_len());
+        let rows = k * batch;
+        self.ensure_capacity(st, batch)?;
+        if st.params_batch != batch {
+            self.write_params(batch)?;
+            st.params_batch = batch;
+        }
+        let read_done = Arc::clone(&st.read_done);
+        let upload_done = Arc::clone(&st.upload_done);
+        let acts = st.acts.as_mut().ok_or_else(|| BackendError::Device("activation buffers missing".into()))?;
+        let in_bytes: &[u8] = bytemuck::cast_slice(input);
+        let out_bytes = (rows * t * 4) as u64;
+        let map_err = |e: wgpu::MapRangeError| BackendError::Device(format!("mapping a staging buffer: {e}"));
+
+        if !acts.upload_mapped {
+            *upload_done.lock().unwrap_or_else(PoisonError::into_inner) = None;
+            let flag = Arc::clone(&upload_done);
+            acts.upload.slice(..).map_async(wgpu::MapMode::Write, move |r| {
+                *flag.lock().unwrap_or_else(PoisonError::into_inner) = Some(r.is_ok());
+            });
+            wait(device, None)?;
+            ctx.check_health()?;
+            if *upload_done.lock().unwrap_or_else(PoisonError::into_inner) != Some(true) {
+                return Err(BackendError::Device("could not map the upload buffer".into()));
+            }
+            acts.upload_mapped = true;
+        }
+        acts.upload.get_mapped_range_mut(..in_bytes.len() as u64).map_err(map_err)?.copy_from_slice(in_bytes);
+        acts.upload.unmap();
+        acts.upload_mapped = false;
+
+        let limits = &ctx.limits;
+        let kern = &ctx.kernels;
+        let max_dim = limits.max_compute_workgroups_per_dimension;
+        let g = |v: usize| u32_of(v, "a workgroup count");
+        let xw_tm = matmul_variant(rows);
+        let adj_tm = matmul_variant(k);
+        let xw_groups = (g(f.div_ceil(MATMUL_BN as usize))?, g(rows.div_ceil(16 * MATMUL_TM[xw_tm] as usize))?);
+        let adj_groups = (g((batch * f).div_ceil(MATMUL_BN as usize))?, g(k.div_ceil(16 * MATMUL_TM[adj_tm] as usize))?);
+        let (tim_x, tim_y) = grid(g((rows * f).div_ceil(TIM_WG as usize))?, max_dim);
+        let fin_groups = (g(t.div_ceil(FINAL_TILE as usize))?, g(rows.div_ceil(FINAL_TILE as usize))?);
+
+        let index = scoped(device, "running the forward", || {
+            let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
+            enc.copy_buffer_to_buffer(&acts.upload, 0, &acts.input, 0, in_bytes.len() as u64);
+            {
+                let mut cp =
+                    enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("tim-gcn"), timestamp_writes: None });
+                cp.set_pipeline(&kern.tim);
+                cp.set_bind_group(0, &acts.tim_bg, &[]);
+                cp.dispatch_workgroups(tim_x, tim_y, 1);
+                for bgs in &acts.layer_bgs {
+                    cp.set_pipeline(&kern.matmul[xw_tm]);
+                    cp.set_bind_group(0, &bgs[0], &[]);
+                    cp.dispatch_workgroups(xw_groups.0, xw_groups.1, 1);
+                    cp.set_pipeline(&kern.matmul[adj_tm]);
+                    cp.set_bind_group(0, &bgs[1], &[]);
+                    cp.dispatch_workgroups(adj_groups.0, adj_groups.1, 1);
+                }
+                cp.set_pipeline(&kern.final_);
+                cp.set_bind_group(0, &acts.final_bg, &[]);
+                cp.dispatch_workgroups(fin_groups.0, fin_groups.1, 1);
+            }
+            enc.copy_buffer_to_buffer(&acts.out, 0, &acts.readback, 0, out_bytes);
+            ctx.queue.submit([enc.finish()])
+        })?;
+
+        *read_done.lock().unwrap_or_else(PoisonError::into_inner) = None;
+        *upload_done.lock().unwrap_or_else(PoisonError::into_inner) = None;
+        let flag = Arc::clone(&read_done);
+        acts.readback.slice(..out_bytes).map_async(wgpu::MapMode::Read, move |r| {
+            *flag.lock().unwrap_or_else(PoisonError::into_inner) = Some(r.is_ok());
+        });
+        // Map the upload buffer again for the next call; it completes with this submission.
+        let flag = Arc::clone(&upload_done);
+        acts.upload.slice(..).map_async(wgpu::MapMode::Write, move |r| {
+            *flag.lock().unwrap_or_else(PoisonError::into_inner) = Some(r.is_ok());
+        });
+        wait(device, Some(index))?;
+        ctx.check_health()?;
+        acts.upload_mapped = *upload_done.lock().unwrap_or_else(PoisonError::into_inner) == Some(true);
+        if *read_done.lock().unwrap_or_else(PoisonError::into_inner) != Some(true) {
+            return Err(BackendError::Device("reading the output back failed".into()));
+        }
+        {
+            let view = acts.readback.get_mapped_range(..out_bytes).map_err(map_err)?;
+            match bytemuck::try_cast_slice::<u8, f32>(&view) {
+                Ok(v) => out.extend_from_slice(v),
+                Err(_) => out.extend(view.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))),
+            }
+        }
+        acts.readback.unmap();
+        Ok(())
+    }
+}
+
+fn upload_weights(ctx: &GpuContext, w: &ModelWeights) -> Result<Weights, BackendError> {
+    let c = &w.config;
+    let device = &ctx.device;
+    let storage = |label: &str, data: &[u8]| {
+        device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: data, usage: BufferUsages::STORAGE })
+    };
+    let floats = |label: &str, v: &[f32]| storage(label, bytemuck::cast_slice(v));
+
+    // TIM: one descriptor per feature (window start, taps, tap offset, bias); the raw frames
+    // are one tap of weight 1 (taps[0]).
+    let n_in = c.input_n;
+    let mut feats: Vec<[u32; 4]> = Vec::with_capacity(c.features());
+    let mut taps: Vec<f32> = vec![1.0];
+    let u = |v: usize| u32_of(v, "a TIM index");
+    for i in 0..c.raw_frames {
+        feats.push([u(n_in - c.raw_frames + i)?, 1, 0, 0f32.to_bits()]);
+    }
+    for (bank, conv) in c.banks.iter().zip(&w.tim) {
+        let base = taps.len();
+        taps.extend_from_slice(&conv.weight);
+        for fi in 0..bank.filters {
+            for p in 0..bank.positions() {
+                feats.push([
+                    u(n_in - bank.observed_frames + p)?,
+                    u(bank.kernel_size)?,
+                    u(base + fi * bank.kernel_size)?,
+                    conv.bias[fi].to_bits(),
+                ]);
+            }
+        }
+    }
+    debug_assert_eq!(feats.len(), c.features());
+    let (bn0_scale, bn0_shift) = w.bn1.folded_affine(c.bn_eps, None);
+    let mut layers = Vec::with_capacity(2 * c.blocks);
+    for (bi, b) in w.blocks.iter().enumerate() {
+        for (gi, (gc, bn)) in [(&b.gc1, &b.bn1), (&b.gc2, &b.bn2)].into_iter().enumerate() {
+            let (scale, shift) = bn.folded_affine(c.bn_eps, Some(&gc.bias));
+            let name = format!("gcbs.{bi}.gc{}", gi + 1);
+            layers.push(LayerBuffers {
+                weight: floats(&format!("{name}.weight"), &gc.weight),
+                att: floats(&format!("{name}.att"), &gc.att),
+                scale: floats(&format!("{name}.scale"), &scale),
+                shift: floats(&format!("{name}.shift"), &shift),
+            });
+        }
+    }
+    let params_stride = (ctx.limits.min_uniform_buffer_offset_alignment as u64).max(PARAMS_BYTES).max(256);
+    let params = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("params"),
+        size: params_stride * SLOTS,
+        usage: BufferUsages::UNIFORM | BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    Ok(Weights {
+        feats: storage("tim.feats", bytemuck::cast_slice(&feats)),
+        taps: floats("tim.taps", &taps),
+        bn0_scale: floats("bn1.scale", &bn0_scale),
+        bn0_shift: floats("bn1.shift", &bn0_shift),
+        layers,
+        final_weight: floats("final.weight", &w.final_weight),
+        final_bias: floats("final.bias", &w.final_bias),
+        params,
+        params_stride,
+    })
+}
+
+impl Backend for GpuBackend {
+    fn kind(&self) -> &'static str {
+        "gpu"
+    }
+
+    fn device_name(&self) -> String {
+        self.ctx.describe()
+    }
+
+    fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    fn forward(&self, input: &[f32], batch: usize) -> Result<Vec<f32>, BackendError> {
+        check_input(&self.config, input, batch)?;
+        if batch == 0 {
+            return Ok(Vec::new());
+        }
+        self.ctx.check_health()?;
+        let c = &self.config;
+        let per_in = c.nodes * c.input_n;
+        let mut out = Vec::with_capacity(batch * c.nodes * c.seq_len());
+        let mut st = self.state.lock().unwrap_or_else(PoisonError::into_inner);
+        let mut start = 0;
+        while start < batch {
+            let n = (batch - start).min(self.max_batch_per_pass);
+            if let Err(e) = self.pass(&mut st, &input[start * per_in..(start + n) * per_in], n, &mut out) {
+                // Do not trust half-used buffers: the next call starts afresh.
+                st.acts = None;
+                st.params_batch = 0;
+                return Err(e);
+            }
+            start += n;
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matmul_variant_pads_least() {
+        assert_eq!(MATMUL_TM[matmul_variant(66)], 1);
+        assert_eq!(MATMUL_TM[matmul_variant(64)], 4);
+        assert_eq!(MATMUL_TM[matmul_variant(32)], 2);
+        assert_eq!(MATMUL_TM[matmul_variant(66 * 17)], 4);
+    }
+
+    #[test]
+    fn grid_stays_within_limits() {
+        assert_eq!(grid(10, 65535), (10, 1));
+        assert_eq!(grid(65536, 65535), (65535, 2));
+        assert_eq!(grid(0, 65535), (1, 1));
+    }
+
+    #[test]
+    fn pass_limit_follows_adapter_limits() {
+        let c = ModelConfig::paper(10, 25);
+        let l = wgpu::Limits::default();
+        // 128 MiB bindings: 134217728 / (4 * 66 * 223) = 2279 sequences.
+        assert_eq!(pass_limit(&c, &l, Some(100_000)).unwrap(), 2279);
+        assert_eq!(pass_limit(&c, &l, None).unwrap(), 2279);
+        assert_eq!(pass_limit(&c, &l, Some(7)).unwrap(), 7);
+        let big = wgpu::Limits { max_storage_buffer_binding_size: 1 << 40, max_buffer_size: 1 << 40, ..l.clone() };
+        assert_eq!(pass_limit(&c, &big, None).unwrap(), DEFAULT_MAX_BATCH_PER_PASS);
+        let few = wgpu::Limits { max_compute_workgroups_per_dimension: 100, ..big };
+        assert_eq!(pass_limit(&c, &few, None).unwrap(), 16 * 100 / 66);
+        let tiny = wgpu::Limits { max_storage_buffer_binding_size: 1024, ..l };
+        assert!(matches!(pass_limit(&c, &tiny, None), Err(BackendError::Device(_))));
+    }
+}
