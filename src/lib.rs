@@ -3,12 +3,13 @@
 //! - [`data`]: Human3.6M files, forward kinematics, training windows and test protocols.
 //! - [`config`], [`weights`]: the model's shapes and its safetensors weights.
 //! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference,
-//!   [`gpu`] the WGSL/wgpu backend.
+//!   [`gpu`] the WGSL/wgpu backend; [`bench`]: throughput and latency of either.
 //! - [`forecast`]: the request/response shared by `posecast predict` and the server.
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity.
 
 pub mod backend;
 pub mod baseline;
+pub mod bench;
 pub mod config;
 pub mod cpu;
 pub mod data;

@@ -67,6 +67,8 @@ enum Command {
         #[arg(long, default_value = "-")]
         input: String,
     },
+    /// Forecasts per second and latency percentiles of a backend, per batch size.
+    Bench(posecast::bench::BenchArgs),
 }
 
 fn load_backend(weights: &PathBuf, kind: BackendKind, adapter: Option<&str>) -> Result<Box<dyn Backend>> {
@@ -104,6 +106,7 @@ fn run(cli: Cli) -> Result<()> {
             let response = forecast::forecast(model.as_ref(), &prepared)?;
             println!("{}", serde_json::to_string(&response)?);
         }
+        Command::Bench(args) => posecast::bench::run(&args)?,
     }
     Ok(())
 }
