@@ -81,10 +81,13 @@ fn batch_1_matches_cpu() {
 fn odd_batches_match_cpu_and_buffers_are_reused() {
     let w = ModelWeights::random(&small_paper(4), 2);
     let Some(g) = gpu(&w) else { return };
-    // Growing, then smaller batches on the same (reused) buffers.
-    for (batch, seed) in [(3, 21), (17, 22), (5, 23), (3, 24)] {
+    assert_eq!(g.buffer_capacity(), 0);
+    // Growing, then smaller batches on the same (reused) buffers: capacity only grows, to the
+    // next power of two.
+    for (batch, seed, capacity) in [(3, 21, 4), (17, 22, 32), (5, 23, 32), (3, 24, 32)] {
         let err = compare(&w, &g, batch, seed);
         assert!(err < TOL_MM, "batch {batch}: GPU differs from CPU by {err} mm");
+        assert_eq!(g.buffer_capacity(), capacity, "after batch {batch}");
     }
 }
 
@@ -149,6 +152,7 @@ fn split_batches_give_the_same_result() {
     let b = split.forward(&input, 17).unwrap();
     let err = max_abs_diff(&a, &b);
     assert!(err <= 1e-4, "split into passes of 4: differs by {err} mm");
+    assert_eq!(split.buffer_capacity(), 4, "passes never allocate past the limit");
     let cpu = CpuBackend::new(&w).forward(&input, 17).unwrap();
     assert!(max_abs_diff(&b, &cpu) < TOL_MM);
 }

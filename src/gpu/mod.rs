@@ -82,7 +82,8 @@ struct Activations {
     /// h, s, y (rows x F each): used only through the bind groups, owned here.
     _hidden: [Buffer; 3],
     out: Buffer,
-    /// MAP_WRITE staging for the input, kept mapped between calls.
+    /// MAP_WRITE staging, kept mapped between calls: the uniforms of every dispatch
+    /// (`params_bytes`), then the input.
     upload: Buffer,
     upload_mapped: bool,
     /// MAP_READ staging for the output.
@@ -96,8 +97,6 @@ struct Activations {
 #[derive(Default)]
 struct State {
     acts: Option<Activations>,
-    /// Batch the uniforms were last written for (0: not yet).
-    params_batch: usize,
     /// Outcome of the last map_async callbacks: readback, upload.
     read_done: Arc<Mutex<Option<bool>>>,
     upload_done: Arc<Mutex<Option<bool>>>,
@@ -220,6 +219,11 @@ impl GpuBackend {
         &self.ctx
     }
 
+    /// Sequences the current activation buffers hold (0 before the first forward).
+    pub fn buffer_capacity(&self) -> usize {
+        self.state.lock().unwrap_or_else(PoisonError::into_inner).acts.as_ref().map_or(0, |a| a.capacity)
+    }
+
     /// Make sure the buffers hold `batch` sequences: grow (to the next power of two, within
     /// the pass limit) only when a larger batch than ever before arrives.
     fn ensure_capacity(&self, st: &mut State, batch: usize) -> Result<(), BackendError> {
@@ -229,7 +233,6 @@ impl GpuBackend {
         let capacity = batch.next_power_of_two().min(self.max_batch_per_pass).max(batch);
         // Free the old buffers first, to lower the peak.
         st.acts = None;
-        st.params_batch = 0;
         let acts = scoped(&self.ctx.device, "allocating activation buffers", || self.create_activations(capacity))?;
         tracing::debug!(capacity, "GPU activation buffers allocated");
         st.acts = Some(acts);
@@ -250,7 +253,12 @@ impl GpuBackend {
         let s = buffer("s", cap * k * f, act, false);
         let y = buffer("y", cap * k * f, act, false);
         let out = buffer("out", cap * k * t, BufferUsages::STORAGE | BufferUsages::COPY_SRC, false);
-        let upload = buffer("upload", cap * k * n_in, BufferUsages::MAP_WRITE | BufferUsages::COPY_SRC, true);
+        let upload = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("upload"),
+            size: self.params_bytes() + 4 * cap * k * n_in,
+            usage: BufferUsages::MAP_WRITE | BufferUsages::COPY_SRC,
+            mapped_at_creation: true,
+        });
         let readback = buffer("readback", cap * k * t, BufferUsages::MAP_READ | BufferUsages::COPY_DST, false);
 
         let w = &self.weights;
@@ -293,8 +301,13 @@ impl GpuBackend {
         Activations { capacity, input, _hidden: [h, s, y], out, upload, upload_mapped: true, readback, tim_bg, layer_bgs, final_bg }
     }
 
-    /// The uniforms of every dispatch, for `batch` sequences.
-    fn write_params(&self, batch: usize) -> Result<(), BackendError> {
+    /// Bytes of the uniform slots.
+    fn params_bytes(&self) -> u64 {
+        self.weights.params_stride * SLOTS
+    }
+
+    /// The uniforms of every dispatch for `batch` sequences, into `dst` (`params_bytes` long).
+    fn write_params(&self, batch: usize, dst: &mut [u8]) -> Result<(), BackendError> {
         let c = &self.config;
         let (k, f, t, n_in) = (c.nodes, c.features(), c.seq_len(), c.input_n);
         let rows = k * batch;
@@ -305,12 +318,10 @@ impl GpuBackend {
         let adj = |mode| [k32, bf, k32, k32, bf, bf, mode, f32_];
         let fin = [u(rows)?, u(t)?, u(f)?, u(batch)?, u(k)?, u(n_in)?, 0, 0];
         let stride = self.weights.params_stride as usize;
-        let mut bytes = vec![0u8; stride * SLOTS as usize];
         for (slot, p) in [(SLOT_TIM, tim), (SLOT_XW, xw), (SLOT_ADJ_TANH, adj(1)), (SLOT_ADJ_RESIDUAL, adj(2)), (SLOT_FINAL, fin)] {
             let at = slot as usize * stride;
-            bytes[at..at + PARAMS_BYTES as usize].copy_from_slice(bytemuck::bytes_of(&Params8(p)));
+            dst[at..at + PARAMS_BYTES as usize].copy_from_slice(bytemuck::bytes_of(&Params8(p)));
         }
-        self.ctx.queue.write_buffer(&self.weights.params, 0, &bytes);
         Ok(())
     }
 
@@ -322,10 +333,14 @@ impl GpuBackend {
         let (k, f, t) = (c.nodes, c.features(), c.seq_len());
         let rows = k * batch;
         self.ensure_capacity(st, batch)?;
-        if st.params_batch != batch {
-            self.write_params(batch)?;
-            st.params_batch = batch;
-        }
+        let mut params = [0u8; 256 * SLOTS as usize];
+        let params_bytes = self.params_bytes();
+        let params = if params_bytes as usize <= params.len() {
+            &mut params[..params_bytes as usize]
+        } else {
+            return Err(BackendError::Device(format!("uniform alignment {} is not supported", self.weights.params_stride)));
+        };
+        self.write_params(batch, params)?;
         let read_done = Arc::clone(&st.read_done);
         let upload_done = Arc::clone(&st.upload_done);
         let acts = st.acts.as_mut().ok_or_else(|| BackendError::Device("activation buffers missing".into()))?;
@@ -346,7 +361,11 @@ impl GpuBackend {
             }
             acts.upload_mapped = true;
         }
-        acts.upload.get_mapped_range_mut(..in_bytes.len() as u64).map_err(map_err)?.copy_from_slice(in_bytes);
+        {
+            let mut view = acts.upload.get_mapped_range_mut(..params_bytes + in_bytes.len() as u64).map_err(map_err)?;
+            view.slice(..params.len()).copy_from_slice(params);
+            view.slice(params.len()..).copy_from_slice(in_bytes);
+        }
         acts.upload.unmap();
         acts.upload_mapped = false;
 
@@ -363,7 +382,8 @@ impl GpuBackend {
 
         let index = scoped(device, "running the forward", || {
             let mut enc = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
-            enc.copy_buffer_to_buffer(&acts.upload, 0, &acts.input, 0, in_bytes.len() as u64);
+            enc.copy_buffer_to_buffer(&acts.upload, 0, &self.weights.params, 0, params_bytes);
+            enc.copy_buffer_to_buffer(&acts.upload, params_bytes, &acts.input, 0, in_bytes.len() as u64);
             {
                 let mut cp =
                     enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("tim-gcn"), timestamp_writes: None });
@@ -461,6 +481,7 @@ fn upload_weights(ctx: &GpuContext, w: &ModelWeights) -> Result<Weights, Backend
             });
         }
     }
+    // 256 is the largest alignment WebGPU allows an adapter to ask for.
     let params_stride = (ctx.limits.min_uniform_buffer_offset_alignment as u64).max(PARAMS_BYTES).max(256);
     let params = device.create_buffer(&wgpu::BufferDescriptor {
         label: Some("params"),
@@ -510,7 +531,6 @@ impl Backend for GpuBackend {
             if let Err(e) = self.pass(&mut st, &input[start * per_in..(start + n) * per_in], n, &mut out) {
                 // Do not trust half-used buffers: the next call starts afresh.
                 st.acts = None;
-                st.params_batch = 0;
                 return Err(e);
             }
             start += n;
