@@ -1,6 +1,7 @@
 //! The GPU backend against the CPU backend (and the reference vectors). Every test that needs
 //! an adapter skips with a visible `SKIPPED:` line when the machine has no adapter at all; a
-//! software one (llvmpipe from mesa-vulkan-drivers) counts, so CI runs them.
+//! software one (llvmpipe from mesa-vulkan-drivers) counts, so CI runs them. With
+//! `POSECAST_REQUIRE_GPU=1` a missing adapter fails the tests instead.
 
 mod common;
 
@@ -28,6 +29,10 @@ fn context() -> Option<Arc<GpuContext>> {
         .get_or_init(|| {
             let adapters = adapter::available();
             if adapters.is_empty() {
+                // CI sets this so that a runner without llvmpipe fails instead of skipping.
+                if std::env::var_os("POSECAST_REQUIRE_GPU").is_some_and(|v| v != "0") {
+                    panic!("POSECAST_REQUIRE_GPU is set but no GPU adapter exists");
+                }
                 return None;
             }
             let ctx = GpuContext::new(&options()).expect("an adapter exists, so the GPU backend must open");
