@@ -7,8 +7,9 @@
 //! the output out. Activations use the CPU backend's node-major layout `h[k][b][f]`, so
 //! `X @ W` is one (nodes * batch, F) x (F, F) product and `A @ S` one (nodes, nodes) x
 //! (nodes, batch * F) product; they never leave the GPU. Weights are uploaded once at load.
-//! Activation, upload and readback buffers, bind groups and uniforms are kept between calls and
-//! rebuilt only when a larger batch arrives.
+//! Activation, upload and readback buffers and bind groups are kept between calls and rebuilt
+//! only when a larger batch arrives; the upload buffer stays mapped between calls and carries
+//! the dispatches' uniforms ahead of the input, so a call allocates no GPU memory or staging.
 //!
 //! A batch larger than the adapter's limits allow in one pass (storage binding size, buffer
 //! size, workgroups per dimension, 32-bit indices) or than `max_batch_per_pass` is split into
@@ -34,7 +35,8 @@ use crate::weights::ModelWeights;
 /// limits say otherwise: past this the GPU is saturated and bigger passes only cost memory.
 pub const DEFAULT_MAX_BATCH_PER_PASS: usize = 4096;
 
-/// How to open the GPU backend.
+/// How to open the GPU backend. The default takes the best hardware adapter and no software
+/// one; `backend::open` allows software for `--backend gpu`.
 #[derive(Clone, Debug, Default)]
 pub struct GpuOptions {
     /// Split batches into passes of at most this many sequences (the adapter's limits may
@@ -195,7 +197,8 @@ impl GpuBackend {
         Self::with_context(ctx, weights, opts)
     }
 
-    /// Upload the model to an existing device (several models can share one).
+    /// Upload the model to an existing device (several models can share one). Only
+    /// `opts.max_batch_per_pass` is read here; the adapter was chosen with the context.
     pub fn with_context(ctx: Arc<GpuContext>, weights: &ModelWeights, opts: &GpuOptions) -> Result<Self, BackendError> {
         let c = weights.config.clone();
         c.validate().map_err(|e| BackendError::Device(e.to_string()))?;
