@@ -2,13 +2,15 @@
 //!
 //! - [`data`]: Human3.6M files, forward kinematics, training windows and test protocols.
 //! - [`config`], [`weights`]: the model's shapes and its safetensors weights.
-//! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference.
+//! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference,
+//!   [`gpu`] the WGSL/wgpu backend; [`bench`]: throughput and latency of either.
 //! - [`forecast`]: the request/response shared by `posecast predict` and the server.
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity.
 //! - `train` (feature `train`): the candle trainer.
 
 pub mod backend;
 pub mod baseline;
+pub mod bench;
 pub mod config;
 pub mod cpu;
 pub mod data;
@@ -17,9 +19,11 @@ pub mod forecast;
 pub mod linalg;
 #[cfg(feature = "train")]
 pub mod train;
+pub mod gpu;
 pub mod weights;
 
 pub use backend::{Backend, BackendError, BackendKind};
 pub use config::ModelConfig;
 pub use cpu::CpuBackend;
+pub use gpu::{GpuBackend, GpuOptions};
 pub use weights::ModelWeights;

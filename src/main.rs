@@ -67,7 +67,9 @@ enum Command {
         #[arg(long, default_value = "-")]
         input: String,
     },
-    /// Train TIM-GCN on Human3.6M with the paper's recipe (candle, CPU).
+    /// Forecasts per second and latency percentiles of a backend, per batch size.
+    Bench(posecast::bench::BenchArgs),
+    /// Train TIM-GCN on Human3.6M with the paper's recipe (native engine or candle, CPU).
     #[cfg(feature = "train")]
     Train(TrainArgs),
 }
@@ -235,6 +237,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         #[cfg(feature = "train")]
         Command::Train(args) => run_train(args)?,
+        Command::Bench(args) => posecast::bench::run(&args)?,
     }
     Ok(())
 }
