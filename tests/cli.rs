@@ -42,7 +42,9 @@ fn predict_prints_what_the_library_computes() {
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let cpu = CpuBackend::new(&ModelWeights::load(&w).unwrap());
     let want = forecast(&cpu, &parse_request(request().as_bytes(), &cpu_config(&cpu), 1 << 20).unwrap()).unwrap();
-    assert_eq!(got, serde_json::to_value(&want).unwrap());
+    // Compare as printed text parses: f32 values written in their shortest form.
+    let want: serde_json::Value = serde_json::from_str(&serde_json::to_string(&want).unwrap()).unwrap();
+    assert_eq!(got, want);
     assert_eq!(got["horizon_ms"], 200);
     assert_eq!(got["frames"].as_array().unwrap().len(), 5);
 }

@@ -87,6 +87,7 @@ fn full_pose_layout_keeps_fixed_joints_and_copies_duplicates() {
 #[test]
 fn every_invalid_request_is_a_clear_error() {
     let ok = frames(10, 66, 1);
+    let mixed = [frames(5, 66, 1), frames(5, 96, 1)].concat();
     let cases: Vec<(serde_json::Value, &str)> = vec![
         (json!({"frames": ok, "sequences": [ok]}), "invalid_shape"),
         (json!({}), "invalid_shape"),
@@ -94,7 +95,7 @@ fn every_invalid_request_is_a_clear_error() {
         (json!({"sequences": vec![ok.clone(); 9]}), "too_many_sequences"),
         (json!({"frames": frames(9, 66, 1)}), "too_few_frames"),
         (json!({"frames": frames(10, 65, 1)}), "bad_frame_width"),
-        (json!({"frames": [frames(5, 66, 1), frames(5, 96, 1)].concat()}), "mixed_frame_widths"),
+        (json!({"frames": mixed}), "mixed_frame_widths"),
         (json!({"frames": ok, "horizon_ms": 30}), "bad_horizon"),
         (json!({"frames": ok, "horizon_ms": 0}), "bad_horizon"),
         (json!({"frames": ok, "horizon_ms": 1040}), "bad_horizon"),
