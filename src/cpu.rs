@@ -118,7 +118,7 @@ impl CpuBackend {
             let seq = &input[(b * k + node) * n_in..(b * k + node + 1) * n_in];
             self.tim_features(seq, out);
             let off = node * f;
-            apply_affine_tanh(out, &self.bn0.scale[off..off + f], &self.bn0.shift[off..off + f]);
+            affine_tanh(out, &self.bn0.scale[off..off + f], &self.bn0.shift[off..off + f]);
         });
 
         for (i, layer) in self.layers.iter().enumerate() {
@@ -131,22 +131,27 @@ impl CpuBackend {
             matmul(y, View::new(&layer.att, k, k), View::new(s, k, batch * f), false, self.threads);
             let affine = &layer.affine;
             let per_node = batch * f;
-            if second {
-                h.par_chunks_mut(per_node).zip(y.par_chunks(per_node)).enumerate().for_each(|(node, (hn, yn))| {
-                    let (a, b) = (&affine.scale[node * f..(node + 1) * f], &affine.shift[node * f..(node + 1) * f]);
-                    for (hr, yr) in hn.chunks_mut(f).zip(yn.chunks(f)) {
-                        for ((hv, yv), (a, b)) in hr.iter_mut().zip(yr).zip(a.iter().zip(b)) {
-                            *hv += fast_tanh(yv * a + b);
-                        }
-                    }
-                });
-            } else {
-                y.par_chunks_mut(per_node).enumerate().for_each(|(node, yn)| {
-                    let (a, b) = (&affine.scale[node * f..(node + 1) * f], &affine.shift[node * f..(node + 1) * f]);
-                    for yr in yn.chunks_mut(f) {
-                        apply_affine_tanh(yr, a, b);
-                    }
-                });
+            // Each node's block of rows shares one row of scale and shift.
+            let epilogue = |node: usize, dst: &mut [f32], src: Option<&[f32]>| {
+                let (a, b) = (&affine.scale[node * f..(node + 1) * f], &affine.shift[node * f..(node + 1) * f]);
+                match src {
+                    Some(yn) => dst.chunks_mut(f).zip(yn.chunks(f)).for_each(|(hr, yr)| add_affine_tanh(hr, yr, a, b)),
+                    None => dst.chunks_mut(f).for_each(|yr| affine_tanh(yr, a, b)),
+                }
+            };
+            // Small batches run the element-wise pass on one thread: it is too short to split.
+            let parallel = rows * f >= 1 << 16;
+            match (second, parallel) {
+                (true, true) => h
+                    .par_chunks_mut(per_node)
+                    .zip(y.par_chunks(per_node))
+                    .enumerate()
+                    .for_each(|(node, (hn, yn))| epilogue(node, hn, Some(yn))),
+                (true, false) => {
+                    h.chunks_mut(per_node).zip(y.chunks(per_node)).enumerate().for_each(|(node, (hn, yn))| epilogue(node, hn, Some(yn)))
+                }
+                (false, true) => y.par_chunks_mut(per_node).enumerate().for_each(|(node, yn)| epilogue(node, yn, None)),
+                (false, false) => y.chunks_mut(per_node).enumerate().for_each(|(node, yn)| epilogue(node, yn, None)),
             }
         }
 
@@ -166,11 +171,54 @@ impl CpuBackend {
     }
 }
 
-/// `x = tanh(x * scale + shift)`, element by element.
-#[inline]
-fn apply_affine_tanh(x: &mut [f32], scale: &[f32], shift: &[f32]) {
-    x.iter_mut().zip(scale).zip(shift).for_each(|((v, a), b)| *v = fast_tanh(*v * a + b));
+/// Compile `$body` (a call of an `#[inline(always)]` function) once for AVX-512, once for
+/// AVX2 + FMA and once for the baseline, and run the best one this CPU supports. The loops
+/// are written plainly; the compiler vectorises each copy for its instruction set.
+macro_rules! dispatch_simd {
+    ($name:ident ($($arg:ident: $ty:ty),*) => $body:ident) => {
+        pub fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) { $body($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) { $body($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the instructions this copy was compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
 }
+
+#[inline(always)]
+fn affine_tanh_body(x: &mut [f32], scale: &[f32], shift: &[f32]) {
+    let n = x.len().min(scale.len()).min(shift.len());
+    let (x, scale, shift) = (&mut x[..n], &scale[..n], &shift[..n]);
+    for i in 0..n {
+        x[i] = fast_tanh(x[i] * scale[i] + shift[i]);
+    }
+}
+
+#[inline(always)]
+fn add_affine_tanh_body(acc: &mut [f32], x: &[f32], scale: &[f32], shift: &[f32]) {
+    let n = acc.len().min(x.len()).min(scale.len()).min(shift.len());
+    let (acc, x, scale, shift) = (&mut acc[..n], &x[..n], &scale[..n], &shift[..n]);
+    for i in 0..n {
+        acc[i] += fast_tanh(x[i] * scale[i] + shift[i]);
+    }
+}
+
+// `x = tanh(x * scale + shift)`, element by element.
+dispatch_simd!(affine_tanh(x: &mut [f32], scale: &[f32], shift: &[f32]) => affine_tanh_body);
+// `acc += tanh(x * scale + shift)`: the second layer of a block plus its residual.
+dispatch_simd!(add_affine_tanh(acc: &mut [f32], x: &[f32], scale: &[f32], shift: &[f32]) => add_affine_tanh_body);
 
 /// tanh as a 13/6 rational polynomial (the form Eigen uses for float), clamped where tanh
 /// is within an ulp of 1. Accurate to a few float ulps and branch-free, so loops vectorise.
