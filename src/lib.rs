@@ -5,6 +5,7 @@
 //! - [`backend`]: the batched forward both backends implement; [`cpu`] is the reference.
 //! - [`forecast`]: the request/response shared by `posecast predict` and the server.
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity.
+//! - [`server`]: `posecast serve`, the HTTP server with dynamic batching.
 
 pub mod backend;
 pub mod baseline;
@@ -13,6 +14,7 @@ pub mod cpu;
 pub mod data;
 pub mod eval;
 pub mod forecast;
+pub mod server;
 pub mod weights;
 
 pub use backend::{Backend, BackendError, BackendKind};

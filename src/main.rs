@@ -67,6 +67,12 @@ enum Command {
         #[arg(long, default_value = "-")]
         input: String,
     },
+    /// Serve forecasts over HTTP: POST /predict with dynamic batching, health checks, metrics.
+    Serve(posecast::server::cli::ServeArgs),
+    /// Probe a server's health endpoint: exit 0 on 200 (the container's HEALTHCHECK).
+    Healthcheck(posecast::server::cli::HealthcheckArgs),
+    /// Load-test a running server on loopback: latency and throughput per concurrency.
+    BenchHttp(posecast::server::cli::BenchHttpArgs),
 }
 
 fn load_backend(weights: &PathBuf, kind: BackendKind, adapter: Option<&str>) -> Result<Box<dyn Backend>> {
@@ -104,16 +110,21 @@ fn run(cli: Cli) -> Result<()> {
             let response = forecast::forecast(model.as_ref(), &prepared)?;
             println!("{}", serde_json::to_string(&response)?);
         }
+        Command::Serve(args) => posecast::server::cli::serve(args)?,
+        Command::Healthcheck(args) => posecast::server::cli::healthcheck(args)?,
+        Command::BenchHttp(args) => posecast::server::cli::bench_http(args)?,
     }
     Ok(())
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    let log_format = match &cli.command {
+        Command::Serve(args) => args.log_format,
+        _ => posecast::server::cli::LogFormat::Text,
+    };
+    posecast::server::cli::init_logging(log_format);
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

@@ -1,0 +1,253 @@
+//! The server's subcommands: `serve`, `healthcheck` and `bench-http`. Their arguments live
+//! here so `main.rs` only names them.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use axum::body::Bytes;
+use axum::http::{Method, StatusCode};
+use tokio::sync::oneshot;
+
+use crate::backend::{self, BackendKind};
+use crate::config::ModelConfig;
+use crate::server::client::{self, HttpUrl};
+use crate::server::{bench, Server, ServerOptions};
+use crate::weights::ModelWeights;
+
+/// Where `serve` looks for weights unless told otherwise (relative to the working directory).
+pub const DEFAULT_WEIGHTS: &str = "weights/tim-h36m-10-25.safetensors";
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    /// Weight file (safetensors).
+    #[arg(long, env = "POSECAST_WEIGHTS", default_value = DEFAULT_WEIGHTS)]
+    pub weights: PathBuf,
+    #[arg(long, env = "POSECAST_BACKEND", value_enum, default_value = "auto")]
+    pub backend: BackendKind,
+    /// GPU adapter to use, by a substring of its name.
+    #[arg(long, env = "POSECAST_ADAPTER")]
+    pub adapter: Option<String>,
+    /// Address to listen on.
+    #[arg(long, env = "POSECAST_ADDR", default_value = "0.0.0.0:8080")]
+    pub addr: SocketAddr,
+    /// Most sequences in one forward.
+    #[arg(long, env = "POSECAST_MAX_BATCH", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub max_batch: u32,
+    /// Longest a queued sequence waits for others to share its forward, in ms (no wait when
+    /// no other request is on its way).
+    #[arg(long, env = "POSECAST_MAX_DELAY_MS", default_value_t = 2.0)]
+    pub max_delay_ms: f64,
+    /// Sequences that may wait for a forward; beyond that, 503 with Retry-After.
+    #[arg(long, env = "POSECAST_QUEUE", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
+    pub queue: u32,
+    /// Largest request body in bytes (413 beyond).
+    #[arg(long, env = "POSECAST_MAX_BODY_BYTES", default_value_t = 4 << 20)]
+    pub max_body_bytes: usize,
+    /// Most sequences in one request (422 beyond); default --max-batch. Larger than
+    /// --max-batch splits a request across forwards.
+    #[arg(long, env = "POSECAST_MAX_SEQUENCES", value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_sequences: Option<u32>,
+    /// Require this key (`Authorization: Bearer KEY` or `x-api-key: KEY`) on every route
+    /// but /healthz and /readyz.
+    #[arg(long, env = "POSECAST_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// Log lines on standard error: text, or one JSON object a line.
+    #[arg(long, env = "POSECAST_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+    /// Development only: serve seeded random weights of the paper's 10-25 model instead of
+    /// --weights.
+    #[arg(long, hide = true)]
+    pub random_weights: Option<u32>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct HealthcheckArgs {
+    /// URL to probe; exit 0 on 200, 1 otherwise.
+    #[arg(long, default_value = "http://127.0.0.1:8080/healthz")]
+    pub url: String,
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout_s: f64,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct BenchHttpArgs {
+    /// Base URL of a running server (loopback only).
+    #[arg(long)]
+    pub url: String,
+    /// Concurrent clients per level, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
+    pub concurrency: Vec<usize>,
+    /// Measured seconds per level.
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// Unmeasured seconds before each level.
+    #[arg(long, default_value_t = 1.0)]
+    pub warmup_seconds: f64,
+    /// Requests over all levels at most.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub max_requests: u64,
+    /// Sequences per request.
+    #[arg(long, default_value_t = 1)]
+    pub sequences: usize,
+    #[arg(long, env = "POSECAST_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Install the tracing subscriber on standard error: human-readable text or JSON lines.
+pub fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt().with_writer(std::io::stderr).with_env_filter(filter);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().with_current_span(true).with_span_list(false).init(),
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting the async runtime")
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("SIGINT: shutting down"),
+        _ = term => tracing::info!("SIGTERM: shutting down"),
+    }
+}
+
+pub fn serve(args: ServeArgs) -> Result<()> {
+    if !(0.0..=10_000.0).contains(&args.max_delay_ms) {
+        bail!("--max-delay-ms must be between 0 and 10000");
+    }
+    let max_batch = args.max_batch as usize;
+    let opts = ServerOptions {
+        max_batch,
+        max_delay: Duration::from_secs_f64(args.max_delay_ms / 1e3),
+        queue: args.queue as usize,
+        max_body_bytes: args.max_body_bytes,
+        max_sequences: args.max_sequences.map_or(max_batch, |m| m as usize),
+        api_key: args.api_key.clone(),
+        requested_adapter: args.adapter.clone(),
+    };
+    opts.validate()?;
+
+    let weights = match args.random_weights {
+        Some(seed) => {
+            tracing::warn!(seed, "serving RANDOM weights (--random-weights): forecasts are meaningless");
+            ModelWeights::random(&ModelConfig::paper(10, 25), seed)
+        }
+        None => {
+            let path = &args.weights;
+            if !path.is_file() {
+                bail!(
+                    "weight file {} not found: give --weights FILE (or POSECAST_WEIGHTS); the trainer writes {}",
+                    path.display(),
+                    DEFAULT_WEIGHTS
+                );
+            }
+            ModelWeights::load(path).with_context(|| format!("loading {}", path.display()))?
+        }
+    };
+    let model = backend::open(&weights, args.backend, args.adapter.as_deref())?;
+    tracing::info!(
+        model = %weights.config.name, backend = model.kind(), adapter = %model.device_name(),
+        "weights loaded"
+    );
+    // A GPU server falls back to the CPU after a device failure.
+    let fallback: Option<crate::server::batcher::Fallback> = (model.kind() != "cpu").then(|| {
+        let weights = weights.clone();
+        Box::new(move || Ok(Box::new(crate::cpu::CpuBackend::new(&weights)) as Box<dyn backend::Backend>))
+            as crate::server::batcher::Fallback
+    });
+    let server = Server::new(model, fallback, opts)?;
+
+    runtime()?.block_on(async move {
+        let listener =
+            tokio::net::TcpListener::bind(args.addr).await.with_context(|| format!("cannot listen on {}", args.addr))?;
+        tracing::info!(addr = %listener.local_addr()?, "listening");
+        let (failed_tx, failed_rx) = oneshot::channel::<String>();
+        let warm = server.clone();
+        tokio::spawn(async move {
+            if let Err(e) = warm.warm_up().await {
+                tracing::error!(error = %e, "warm-up failed: shutting down");
+                let _ = failed_tx.send(e.to_string());
+            }
+        });
+        let (stop_tx, stop_rx) = oneshot::channel::<()>();
+        let stopped = async move {
+            let _ = stop_rx.await;
+        };
+        let serving = tokio::spawn(server.serve(listener, stopped));
+        let failure = tokio::select! {
+            _ = shutdown_signal() => None,
+            Ok(e) = failed_rx => Some(e),
+        };
+        let _ = stop_tx.send(());
+        serving.await.context("the server task failed")?.context("serving")?;
+        match failure {
+            Some(e) => bail!("warm-up failed: {e}"),
+            None => Ok(()),
+        }
+    })
+}
+
+pub fn healthcheck(args: HealthcheckArgs) -> Result<()> {
+    let url = HttpUrl::parse(&args.url)?;
+    let timeout = Duration::from_secs_f64(args.timeout_s.clamp(0.1, 60.0));
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let r = rt.block_on(client::request(&url, Method::GET, &[], Bytes::new(), timeout))?;
+    if r.status != StatusCode::OK {
+        bail!("{} answered {}: {}", args.url, r.status, r.text());
+    }
+    Ok(())
+}
+
+pub fn bench_http(args: BenchHttpArgs) -> Result<()> {
+    let opts = bench::BenchOptions {
+        url: HttpUrl::parse(&args.url)?,
+        concurrency: args.concurrency,
+        seconds: args.seconds,
+        warmup_seconds: args.warmup_seconds,
+        max_requests: args.max_requests,
+        sequences: args.sequences,
+        api_key: args.api_key,
+    };
+    let report = runtime()?.block_on(bench::run(opts))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.table());
+    }
+    Ok(())
+}

@@ -1,0 +1,146 @@
+//! The server's Prometheus metrics.
+//!
+//! Each [`Metrics`] owns its own `PrometheusRecorder` and registers its series on it directly,
+//! rather than installing a process-wide recorder: several servers can live in one process
+//! (the tests start many) and each one's `/metrics` shows only its own traffic. Nothing here
+//! touches the global `metrics` recorder, so an embedding program may install its own.
+
+use metrics::{Counter, Gauge, Histogram, Key, KeyName, Label, Level, Metadata, Recorder, SharedString, Unit};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder};
+
+use crate::config::ModelConfig;
+
+pub const HTTP_REQUESTS: &str = "posecast_http_requests_total";
+pub const HTTP_DURATION: &str = "posecast_http_request_duration_seconds";
+pub const FORWARD_DURATION: &str = "posecast_forward_duration_seconds";
+pub const BATCH_SIZE: &str = "posecast_batch_size";
+pub const QUEUE_DEPTH: &str = "posecast_queue_depth";
+pub const QUEUE_CAPACITY: &str = "posecast_queue_capacity";
+pub const QUEUE_REJECTIONS: &str = "posecast_queue_rejections_total";
+pub const FORECASTS: &str = "posecast_forecasts_total";
+pub const FORWARD_ERRORS: &str = "posecast_forward_errors_total";
+pub const BACKEND_FALLBACKS: &str = "posecast_backend_fallbacks_total";
+pub const READY: &str = "posecast_ready";
+pub const MODEL_INFO: &str = "posecast_model_info";
+pub const BACKEND_INFO: &str = "posecast_backend_info";
+
+const SECONDS_BUCKETS: &[f64] =
+    &[0.0001, 0.00025, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0];
+
+static METADATA: Metadata<'static> = Metadata::new(module_path!(), Level::INFO, Some(module_path!()));
+
+pub struct Metrics {
+    recorder: PrometheusRecorder,
+    handle: PrometheusHandle,
+    pub forward_seconds: Histogram,
+    pub batch_size: Histogram,
+    pub queue_depth: Gauge,
+    pub queue_rejections: Counter,
+    pub forecasts: Counter,
+    pub fallbacks: Counter,
+    ready: Gauge,
+}
+
+impl Metrics {
+    pub fn new(model: &ModelConfig, queue_capacity: usize) -> Self {
+        let builder = PrometheusBuilder::new()
+            .set_buckets_for_metric(Matcher::Full(HTTP_DURATION.into()), SECONDS_BUCKETS)
+            .and_then(|b| b.set_buckets_for_metric(Matcher::Full(FORWARD_DURATION.into()), SECONDS_BUCKETS))
+            .and_then(|b| b.set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS));
+        // Only an empty bucket list is refused, and these are constants.
+        let recorder = match builder {
+            Ok(b) => b.build_recorder(),
+            Err(_) => PrometheusBuilder::new().build_recorder(),
+        };
+        let describe = |name: &'static str, unit: Option<Unit>, help: &'static str, kind: char| {
+            let (n, h) = (KeyName::from_const_str(name), SharedString::const_str(help));
+            match kind {
+                'c' => recorder.describe_counter(n, unit, h),
+                'g' => recorder.describe_gauge(n, unit, h),
+                _ => recorder.describe_histogram(n, unit, h),
+            }
+        };
+        describe(HTTP_REQUESTS, None, "HTTP requests answered, by route, method and status.", 'c');
+        describe(HTTP_DURATION, Some(Unit::Seconds), "HTTP request latency, by route.", 'h');
+        describe(FORWARD_DURATION, Some(Unit::Seconds), "Model forward latency (one batch).", 'h');
+        describe(BATCH_SIZE, None, "Sequences per model forward.", 'h');
+        describe(QUEUE_DEPTH, None, "Sequences queued for a forward.", 'g');
+        describe(QUEUE_CAPACITY, None, "Sequences the queue holds at most (--queue).", 'g');
+        describe(QUEUE_REJECTIONS, None, "Requests refused with 503 because the queue was full.", 'c');
+        describe(FORECASTS, None, "Sequences forecast.", 'c');
+        describe(FORWARD_ERRORS, None, "Failed forwards, by reason.", 'c');
+        describe(BACKEND_FALLBACKS, None, "Switches to the CPU backend after a device failure.", 'c');
+        describe(READY, None, "1 when the server accepts forecasts (/readyz is 200).", 'g');
+        describe(MODEL_INFO, None, "The served model.", 'g');
+        describe(BACKEND_INFO, None, "The backend and adapter in use (1), or used before (0).", 'g');
+
+        let key = |name: &'static str| Key::from_name(name);
+        let m = Metrics {
+            forward_seconds: recorder.register_histogram(&key(FORWARD_DURATION), &METADATA),
+            batch_size: recorder.register_histogram(&key(BATCH_SIZE), &METADATA),
+            queue_depth: recorder.register_gauge(&key(QUEUE_DEPTH), &METADATA),
+            queue_rejections: recorder.register_counter(&key(QUEUE_REJECTIONS), &METADATA),
+            forecasts: recorder.register_counter(&key(FORECASTS), &METADATA),
+            fallbacks: recorder.register_counter(&key(BACKEND_FALLBACKS), &METADATA),
+            ready: recorder.register_gauge(&key(READY), &METADATA),
+            handle: recorder.handle(),
+            recorder,
+        };
+        m.queue_depth.set(0.0);
+        m.ready.set(0.0);
+        m.recorder.register_gauge(&key(QUEUE_CAPACITY), &METADATA).set(queue_capacity as f64);
+        let labels = vec![
+            Label::new("name", model.name.clone()),
+            Label::new("input_n", model.input_n.to_string()),
+            Label::new("output_n", model.output_n.to_string()),
+            Label::new("fps", model.fps.to_string()),
+        ];
+        m.recorder.register_gauge(&Key::from_parts(MODEL_INFO, labels), &METADATA).set(1.0);
+        m
+    }
+
+    /// Mark `backend` on `adapter` as the one in use (1); a previous one drops to 0.
+    pub fn set_backend(&self, backend: &str, adapter: &str, previous: Option<(&str, &str)>) {
+        let gauge = |b: &str, a: &str| {
+            let labels = vec![Label::new("backend", b.to_string()), Label::new("adapter", a.to_string())];
+            self.recorder.register_gauge(&Key::from_parts(BACKEND_INFO, labels), &METADATA)
+        };
+        if let Some((b, a)) = previous {
+            gauge(b, a).set(0.0);
+        }
+        gauge(backend, adapter).set(1.0);
+    }
+
+    pub fn set_ready(&self, ready: bool) {
+        self.ready.set(if ready { 1.0 } else { 0.0 });
+    }
+
+    pub fn forward_error(&self, reason: &'static str) {
+        let key = Key::from_parts(FORWARD_ERRORS, vec![Label::new("reason", reason)]);
+        self.recorder.register_counter(&key, &METADATA).increment(1);
+    }
+
+    /// Count one answered HTTP request. `route` is the matched route pattern (never the raw
+    /// path, which would let clients create series without bound).
+    pub fn http_request(&self, route: &str, method: &str, status: u16, seconds: f64) {
+        let labels = vec![
+            Label::new("route", route.to_string()),
+            Label::new("method", method.to_string()),
+            Label::new("status", status.to_string()),
+        ];
+        self.recorder.register_counter(&Key::from_parts(HTTP_REQUESTS, labels), &METADATA).increment(1);
+        let key = Key::from_parts(HTTP_DURATION, vec![Label::new("route", route.to_string())]);
+        self.recorder.register_histogram(&key, &METADATA).record(seconds);
+    }
+
+    /// The Prometheus text exposition of every series.
+    pub fn render(&self) -> String {
+        self.handle.render()
+    }
+
+    /// Fold recent histogram samples into their buckets, so memory stays flat between scrapes.
+    pub fn upkeep(&self) {
+        self.handle.run_upkeep();
+    }
+}
