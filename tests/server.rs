@@ -1,0 +1,843 @@
+//! The HTTP server, against real servers on ephemeral 127.0.0.1 ports started in-process
+//! (random weights, CPU backend), plus the `posecast serve` binary for signals and logs.
+
+use std::collections::BTreeSet;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+use posecast::backend::{Backend, BackendError};
+use posecast::config::ModelConfig;
+use posecast::server::batcher::Fallback;
+use posecast::server::client::{Connection, HttpResponse, HttpUrl};
+use posecast::server::{Server, ServerOptions};
+use posecast::{forecast, CpuBackend, ModelWeights};
+use serde_json::{json, Value};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+
+// ---------------------------------------------------------------------------------------
+// Harness
+
+fn weights() -> &'static ModelWeights {
+    static W: OnceLock<ModelWeights> = OnceLock::new();
+    W.get_or_init(|| ModelWeights::random(&ModelConfig::paper(10, 25), 1))
+}
+
+fn cpu() -> Box<dyn Backend> {
+    Box::new(CpuBackend::new(weights()))
+}
+
+/// Log lines of every in-process server, as JSON, for the request-id test.
+fn logs() -> &'static Arc<Mutex<Vec<u8>>> {
+    static LOGS: OnceLock<Arc<Mutex<Vec<u8>>>> = OnceLock::new();
+    LOGS.get_or_init(|| {
+        let buf = Arc::new(Mutex::new(Vec::new()));
+        let writer = buf.clone();
+        let make = move || LogWriter(writer.clone());
+        let _ = tracing_subscriber::fmt()
+            .json()
+            .with_current_span(true)
+            .with_env_filter("posecast=debug")
+            .with_writer(make)
+            .try_init();
+        buf
+    })
+}
+
+struct LogWriter(Arc<Mutex<Vec<u8>>>);
+impl std::io::Write for LogWriter {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+struct TestServer {
+    url: HttpUrl,
+    server: Server,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl TestServer {
+    async fn start(backend: Box<dyn Backend>, fallback: Option<Fallback>, opts: ServerOptions, warm: bool) -> Self {
+        logs();
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let server = Server::new(backend, fallback, opts).unwrap();
+        if warm {
+            server.warm_up().await.unwrap();
+        }
+        let (stop, rx) = oneshot::channel::<()>();
+        let task = tokio::spawn(server.clone().serve(listener, async move {
+            let _ = rx.await;
+        }));
+        let url = HttpUrl::parse(&format!("http://{addr}/")).unwrap();
+        TestServer { url, server, stop: Some(stop), task }
+    }
+
+    async fn cpu(opts: ServerOptions) -> Self {
+        Self::start(cpu(), None, opts, true).await
+    }
+
+    async fn conn(&self) -> Connection {
+        Connection::open(&self.url).await.unwrap()
+    }
+
+    async fn post(&self, body: impl Into<String>) -> HttpResponse {
+        self.conn().await.post_json("/predict", &[], body.into()).await.unwrap()
+    }
+
+    async fn get(&self, path: &str) -> HttpResponse {
+        self.conn().await.get(path, &[]).await.unwrap()
+    }
+
+    async fn metrics(&self) -> String {
+        let r = self.get("/metrics").await;
+        assert_eq!(r.status, 200);
+        r.text()
+    }
+
+    async fn stop(mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        tokio::time::timeout(Duration::from_secs(30), self.task).await.expect("serve returns").unwrap().unwrap();
+    }
+}
+
+fn opts() -> ServerOptions {
+    ServerOptions { max_batch: 64, max_delay: Duration::from_millis(5), queue: 256, max_sequences: 16, ..Default::default() }
+}
+
+/// A sequence of `frames` frames of `width` values, mm-like, from `seed`.
+fn sequence(seed: u32, frames: usize, width: usize) -> Vec<Vec<f64>> {
+    let mut mt = rand_mt::Mt::new(seed);
+    let mut u = || (mt.next_u32() as f64 / u32::MAX as f64 - 0.5) * 1000.0;
+    let start: Vec<f64> = (0..width).map(|_| u()).collect();
+    (0..frames).map(|t| start.iter().map(|v| v + t as f64 * 3.0 + u() * 0.01).collect()).collect()
+}
+
+fn single(seed: u32) -> String {
+    json!({ "frames": sequence(seed, 10, 66) }).to_string()
+}
+
+/// What `posecast predict` answers for `body` on the CPU backend, one forward.
+fn expected(body: &str) -> Value {
+    let b = CpuBackend::new(weights());
+    let p = forecast::parse_request(body.as_bytes(), b.config(), usize::MAX).unwrap();
+    serde_json::to_value(forecast::forecast(&b, &p).unwrap()).unwrap()
+}
+
+/// [`expected`] for many bodies at once, in one forward.
+fn expected_many(bodies: &[String]) -> Vec<Value> {
+    let b = CpuBackend::new(weights());
+    let c = b.config();
+    let prepared: Vec<_> = bodies.iter().map(|x| forecast::parse_request(x.as_bytes(), c, usize::MAX).unwrap()).collect();
+    let input: Vec<f32> = prepared.iter().flat_map(|p| p.batch_input()).collect();
+    let n: usize = prepared.iter().map(|p| p.sequences.len()).sum();
+    let out = b.forward(&input, n).unwrap();
+    let mut chunks = out.chunks(c.nodes * c.seq_len());
+    prepared
+        .iter()
+        .map(|p| {
+            let outs: Vec<&[f32]> = chunks.by_ref().take(p.sequences.len()).collect();
+            serde_json::to_value(p.response(c, &outs)).unwrap()
+        })
+        .collect()
+}
+
+/// JSON equality, numbers within `tol` (batches of another size may round differently).
+fn assert_close(a: &Value, b: &Value, tol: f64, at: &str) {
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) => {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{at}: {x} vs {y}");
+        }
+        (Value::Array(x), Value::Array(y)) => {
+            assert_eq!(x.len(), y.len(), "{at}: lengths");
+            for (i, (p, q)) in x.iter().zip(y).enumerate() {
+                assert_close(p, q, tol, &format!("{at}[{i}]"));
+            }
+        }
+        (Value::Object(x), Value::Object(y)) => {
+            assert_eq!(x.keys().collect::<Vec<_>>(), y.keys().collect::<Vec<_>>(), "{at}: keys");
+            for (k, v) in x {
+                assert_close(v, &y[k], tol, &format!("{at}.{k}"));
+            }
+        }
+        _ => assert_eq!(a, b, "{at}"),
+    }
+}
+
+/// The value of the sample `name` whose labels include every `labels` pair.
+fn sample(text: &str, name: &str, labels: &[(&str, &str)]) -> Option<f64> {
+    text.lines().filter(|l| !l.starts_with('#')).find_map(|l| {
+        let rest = l.strip_prefix(name)?;
+        let (lab, value) = if let Some(r) = rest.strip_prefix('{') { r.rsplit_once('}')? } else { ("", rest) };
+        if !value.starts_with(' ') {
+            return None;
+        }
+        labels.iter().all(|(k, v)| lab.contains(&format!("{k}=\"{v}\""))).then(|| value.trim().parse().ok())?
+    })
+}
+
+fn error_code(r: &HttpResponse) -> String {
+    let v = r.json().unwrap();
+    assert!(v["error"]["message"].as_str().is_some_and(|m| !m.is_empty()), "{v}");
+    v["error"]["code"].as_str().unwrap().to_string()
+}
+
+/// A gate a fake backend waits at before each forward.
+#[derive(Default)]
+struct Gate {
+    closed: Mutex<bool>,
+    cv: Condvar,
+    entered: AtomicUsize,
+}
+
+impl Gate {
+    fn set(&self, closed: bool) {
+        *self.closed.lock().unwrap() = closed;
+        self.cv.notify_all();
+    }
+    fn pass(&self) {
+        self.entered.fetch_add(1, Ordering::SeqCst);
+        let mut c = self.closed.lock().unwrap();
+        while *c {
+            c = self.cv.wait(c).unwrap();
+        }
+    }
+}
+
+/// The CPU backend behind a gate, panicking on a magic input, or failing its device on demand.
+struct Fake {
+    inner: CpuBackend,
+    gate: Arc<Gate>,
+    fail_device: Arc<AtomicBool>,
+    kind: &'static str,
+}
+
+const PANIC_VALUE: f32 = 424242.0;
+
+impl Fake {
+    fn new(kind: &'static str) -> (Self, Arc<Gate>, Arc<AtomicBool>) {
+        let (gate, fail) = (Arc::new(Gate::default()), Arc::new(AtomicBool::new(false)));
+        (Fake { inner: CpuBackend::new(weights()), gate: gate.clone(), fail_device: fail.clone(), kind }, gate, fail)
+    }
+}
+
+impl Backend for Fake {
+    fn kind(&self) -> &'static str {
+        self.kind
+    }
+    fn device_name(&self) -> String {
+        format!("Fake {}", self.kind)
+    }
+    fn config(&self) -> &ModelConfig {
+        self.inner.config()
+    }
+    fn forward(&self, input: &[f32], batch: usize) -> Result<Vec<f32>, BackendError> {
+        self.gate.pass();
+        if input.contains(&PANIC_VALUE) {
+            panic!("fake backend: magic value");
+        }
+        if self.fail_device.swap(false, Ordering::SeqCst) {
+            return Err(BackendError::DeviceLost("fake device lost".into()));
+        }
+        self.inner.forward(input, batch)
+    }
+}
+
+async fn wait_for(what: &str, mut cond: impl FnMut() -> bool) {
+    let until = Instant::now() + Duration::from_secs(20);
+    while !cond() {
+        assert!(Instant::now() < until, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Forecasts
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn predict_answers_exactly_what_the_cli_prints() {
+    let dir = tempfile::tempdir().unwrap();
+    let wpath = dir.path().join("w.safetensors");
+    weights().save(&wpath, 0).unwrap();
+    let backend = CpuBackend::new(&ModelWeights::load(&wpath).unwrap());
+    let s = TestServer::start(Box::new(backend), None, opts(), true).await;
+    let requests = [
+        single(11),
+        json!({ "frames": sequence(12, 14, 96), "horizon_ms": 400 }).to_string(),
+        json!({ "sequences": [sequence(13, 10, 66), sequence(14, 12, 96), sequence(15, 10, 66)] }).to_string(),
+    ];
+    for (i, body) in requests.iter().enumerate() {
+        let req = dir.path().join(format!("r{i}.json"));
+        std::fs::write(&req, body).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_posecast"))
+            .args(["predict", "--backend", "cpu", "--weights"])
+            .arg(&wpath)
+            .arg("--input")
+            .arg(&req)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let r = s.post(body.clone()).await;
+        assert_eq!(r.status, 200, "{}", r.text());
+        assert_eq!(r.header("content-type"), Some("application/json"));
+        assert_eq!(r.text(), String::from_utf8(out.stdout).unwrap().trim_end(), "request {i}");
+    }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_larger_than_max_batch_is_split_across_forwards() {
+    let o = ServerOptions { max_batch: 2, max_sequences: 5, queue: 8, ..opts() };
+    let s = TestServer::cpu(o).await;
+    let body = json!({ "sequences": (0..5).map(|i| sequence(20 + i, 10, 66)).collect::<Vec<_>>() }).to_string();
+    let r = s.post(body.clone()).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_close(&r.json().unwrap(), &expected(&body), 1e-5, "split");
+    let m = s.metrics().await;
+    // Warm-up (1) + three forwards of 2, 2 and 1.
+    assert_eq!(sample(&m, "posecast_batch_size_count", &[]), Some(4.0), "{m}");
+    assert_eq!(sample(&m, "posecast_batch_size_sum", &[]), Some(6.0));
+    assert_eq!(sample(&m, "posecast_forecasts_total", &[]), Some(6.0));
+    let six = json!({ "sequences": (0..6).map(|i| sequence(i, 10, 66)).collect::<Vec<_>>() }).to_string();
+    let r = s.post(six).await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (422, "too_many_sequences"));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sixty_four_concurrent_clients_get_their_own_forecasts_in_shared_batches() {
+    let s = Arc::new(TestServer::cpu(ServerOptions { max_delay: Duration::from_millis(20), ..opts() }).await);
+    let rounds = 2;
+    let bodies: Vec<String> = (0..64 * rounds).map(|i| single(1000 + i)).collect();
+    let want = Arc::new(expected_many(&bodies));
+    let bodies = Arc::new(bodies);
+    let mut tasks = Vec::new();
+    for client in 0..64usize {
+        let (s, bodies, want) = (s.clone(), bodies.clone(), want.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut c = s.conn().await;
+            for round in 0..rounds as usize {
+                let i = client * rounds as usize + round;
+                let r = c.post_json("/predict", &[], bodies[i].clone()).await.unwrap();
+                assert_eq!(r.status, 200, "{}", r.text());
+                assert_close(&r.json().unwrap(), &want[i], 1e-5, &format!("client {client}"));
+            }
+        }));
+    }
+    for t in tasks {
+        t.await.unwrap();
+    }
+    let m = s.metrics().await;
+    let forwards = sample(&m, "posecast_batch_size_count", &[]).unwrap();
+    let singles = sample(&m, "posecast_batch_size_bucket", &[("le", "1")]).unwrap();
+    assert_eq!(sample(&m, "posecast_batch_size_sum", &[]), Some(1.0 + 64.0 * rounds as f64));
+    assert!(forwards - singles >= 1.0, "no batch larger than 1: {forwards} forwards, {singles} of one");
+    assert!(forwards < 64.0 * rounds as f64 / 2.0, "batches too small: {forwards} forwards");
+    assert_eq!(sample(&m, "posecast_queue_depth", &[]), Some(0.0));
+    Arc::try_unwrap(s).ok().unwrap().stop().await;
+}
+
+// ---------------------------------------------------------------------------------------
+// Errors
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_error_has_its_status_code_and_json_body() {
+    let s = TestServer::cpu(ServerOptions { max_body_bytes: 64 << 10, max_sequences: 4, ..opts() }).await;
+    let seq = sequence(1, 10, 66);
+    let mut inf = sequence(2, 10, 66);
+    inf[3][7] = 1e39;
+    let mut mixed = sequence(3, 10, 66);
+    mixed[5] = vec![0.0; 96];
+    let cases: Vec<(&str, String, u16, &str)> = vec![
+        ("not JSON", "{frames: [".into(), 400, "malformed_json"),
+        ("empty body", String::new(), 400, "malformed_json"),
+        ("wrong types", json!({ "frames": "abc" }).to_string(), 400, "malformed_json"),
+        ("both shapes", json!({ "frames": seq, "sequences": [seq] }).to_string(), 422, "invalid_shape"),
+        ("neither shape", json!({ "horizon_ms": 40 }).to_string(), 422, "invalid_shape"),
+        ("no sequences", json!({ "sequences": [] }).to_string(), 422, "no_sequences"),
+        ("too many", json!({ "sequences": vec![seq.clone(); 5] }).to_string(), 422, "too_many_sequences"),
+        ("too few frames", json!({ "frames": &seq[..9] }).to_string(), 422, "too_few_frames"),
+        ("bad width", json!({ "frames": vec![vec![0.0; 65]; 10] }).to_string(), 422, "bad_frame_width"),
+        ("mixed widths", json!({ "frames": mixed }).to_string(), 422, "mixed_frame_widths"),
+        ("overflows f32", json!({ "frames": inf }).to_string(), 422, "non_finite_value"),
+        ("horizon off grid", json!({ "frames": seq, "horizon_ms": 30 }).to_string(), 422, "bad_horizon"),
+        ("horizon too long", json!({ "frames": seq, "horizon_ms": 2000 }).to_string(), 422, "bad_horizon"),
+        ("horizon zero", json!({ "frames": seq, "horizon_ms": 0 }).to_string(), 422, "bad_horizon"),
+        ("over the body limit", json!({ "frames": vec![vec![123.456789; 66]; 120] }).to_string(), 413, "payload_too_large"),
+    ];
+    for (what, body, status, code) in cases {
+        let r = s.post(body).await;
+        assert_eq!(r.status.as_u16(), status, "{what}: {}", r.text());
+        assert_eq!(error_code(&r), code, "{what}");
+        assert_eq!(r.header("content-type"), Some("application/json"), "{what}");
+        assert!(r.header("x-request-id").is_some(), "{what}");
+    }
+    let mut c = s.conn().await;
+    let body = axum::body::Bytes::from(single(1));
+    for ct in [Some("text/plain"), Some("application/x-www-form-urlencoded"), None] {
+        let headers: Vec<(&str, &str)> = ct.iter().map(|v| ("content-type", *v)).collect();
+        let r = c.send(axum::http::Method::POST, "/predict", &headers, body.clone()).await.unwrap();
+        assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (415, "unsupported_media_type"), "{ct:?}");
+    }
+    let ok = c.send(axum::http::Method::POST, "/predict", &[("content-type", "application/json; charset=utf-8")], body).await.unwrap();
+    assert_eq!(ok.status, 200);
+    let r = c.get("/no/such/route", &[]).await.unwrap();
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (404, "not_found"));
+    let r = c.get("/predict", &[]).await.unwrap();
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (405, "method_not_allowed"));
+    assert_eq!(r.header("allow"), Some("POST"));
+    let r = c.send(axum::http::Method::DELETE, "/healthz", &[], Default::default()).await.unwrap();
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (405, "method_not_allowed"));
+    // Still serving after all that.
+    assert_eq!(s.post(single(2)).await.status, 200);
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_http_requests_total", &[("route", "/predict"), ("status", "422")]), Some(11.0));
+    assert_eq!(sample(&m, "posecast_http_requests_total", &[("route", "unmatched"), ("status", "404")]), Some(1.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_api_key_guards_everything_but_health() {
+    let s = TestServer::cpu(ServerOptions { api_key: Some("s3cret-key".into()), ..opts() }).await;
+    let mut c = s.conn().await;
+    for headers in [vec![], vec![("authorization", "Bearer nope")], vec![("x-api-key", "s3cret-keyX")], vec![("authorization", "s3cret-key")]] {
+        let r = c.post_json("/predict", &headers, single(1)).await.unwrap();
+        assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (401, "unauthorized"), "{headers:?}");
+        assert_eq!(r.header("www-authenticate"), Some("Bearer"));
+    }
+    for path in ["/metrics", "/v1/models", "/openapi.json"] {
+        assert_eq!(c.get(path, &[]).await.unwrap().status, 401, "{path}");
+        assert_eq!(c.get(path, &[("x-api-key", "s3cret-key")]).await.unwrap().status, 200, "{path}");
+    }
+    for headers in [vec![("authorization", "Bearer s3cret-key")], vec![("x-api-key", "s3cret-key")]] {
+        let r = c.post_json("/predict", &headers, single(1)).await.unwrap();
+        assert_eq!(r.status, 200, "{headers:?}: {}", r.text());
+    }
+    assert_eq!(c.get("/healthz", &[]).await.unwrap().status, 200);
+    assert_eq!(c.get("/readyz", &[]).await.unwrap().status, 200);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_answers_503_with_retry_after_at_once() {
+    let (fake, gate, _) = Fake::new("cpu");
+    let o = ServerOptions { max_batch: 1, queue: 2, max_sequences: 1, ..opts() };
+    let s = Arc::new(TestServer::start(Box::new(fake), None, o, true).await);
+    gate.set(true);
+    let entered = gate.entered.load(Ordering::SeqCst);
+    let send = |seed| {
+        let s = s.clone();
+        tokio::spawn(async move { s.post(single(seed)).await })
+    };
+    let a = send(1);
+    wait_for("the first forward", || gate.entered.load(Ordering::SeqCst) > entered).await;
+    let (b, c) = (send(2), send(3));
+    wait_for("two queued", || s.server.queue_depth() == 2).await;
+    let started = Instant::now();
+    let r = s.post(single(4)).await;
+    assert!(started.elapsed() < Duration::from_secs(2), "the refusal waited");
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "queue_full"));
+    assert_eq!(r.header("retry-after"), Some("1"));
+    gate.set(false);
+    for t in [a, b, c] {
+        let r = t.await.unwrap();
+        assert_eq!(r.status, 200, "{}", r.text());
+    }
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_queue_rejections_total", &[]), Some(1.0));
+    assert_eq!(sample(&m, "posecast_http_requests_total", &[("route", "/predict"), ("status", "503")]), Some(1.0));
+    Arc::try_unwrap(s).ok().unwrap().stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panicking_backend_does_not_kill_the_server() {
+    let (fake, _, _) = Fake::new("cpu");
+    let s = TestServer::start(Box::new(fake), None, opts(), true).await;
+    let mut bad = sequence(5, 10, 66);
+    bad[9][0] = PANIC_VALUE as f64;
+    let bad = json!({ "frames": bad }).to_string();
+    for _ in 0..3 {
+        let r = s.post(bad.clone()).await;
+        assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (500, "internal_error"));
+        let r = s.post(single(6)).await;
+        assert_eq!(r.status, 200, "{}", r.text());
+        assert_close(&r.json().unwrap(), &expected(&single(6)), 1e-5, "after a panic");
+    }
+    assert_eq!(s.get("/readyz").await.status, 200);
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_forward_errors_total", &[("reason", "panic")]), Some(3.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_device_failure_marks_not_ready_or_falls_back_to_the_cpu() {
+    // Without a fallback: the failed batch gets 503 and the server stays not ready.
+    let (fake, _, fail) = Fake::new("gpu");
+    let s = TestServer::start(Box::new(fake), None, opts(), true).await;
+    fail.store(true, Ordering::SeqCst);
+    let r = s.post(single(7)).await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "device_error"));
+    let r = s.get("/readyz").await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "not_ready"));
+    let r = s.post(single(7)).await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "not_ready"));
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_ready", &[]), Some(0.0));
+    assert_eq!(sample(&m, "posecast_forward_errors_total", &[("reason", "device")]), Some(1.0));
+    s.stop().await;
+
+    // With one: the batch is retried on the CPU, and the server says so.
+    let (fake, _, fail) = Fake::new("gpu");
+    let fallback: Fallback = Box::new(|| Ok(cpu()));
+    let s = TestServer::start(Box::new(fake), Some(fallback), opts(), true).await;
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_backend_info", &[("backend", "gpu"), ("adapter", "Fake gpu")]), Some(1.0));
+    fail.store(true, Ordering::SeqCst);
+    let r = s.post(single(8)).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert_close(&r.json().unwrap(), &expected(&single(8)), 1e-5, "fallback");
+    assert_eq!(s.get("/readyz").await.status, 200);
+    let models = s.get("/v1/models").await.json().unwrap();
+    assert_eq!(models["models"][0]["backend"], "cpu");
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_backend_fallbacks_total", &[]), Some(1.0));
+    assert_eq!(sample(&m, "posecast_backend_info", &[("backend", "gpu")]), Some(0.0));
+    assert_eq!(sample(&m, "posecast_backend_info", &[("backend", "cpu")]), Some(1.0));
+    assert_eq!(sample(&m, "posecast_ready", &[]), Some(1.0));
+    s.stop().await;
+}
+
+// ---------------------------------------------------------------------------------------
+// Lifecycle
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn readyz_is_503_until_the_warm_up_forecast() {
+    let s = TestServer::start(cpu(), None, opts(), false).await;
+    assert_eq!(s.get("/healthz").await.status, 200);
+    let r = s.get("/readyz").await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "not_ready"));
+    assert_eq!(r.header("retry-after"), Some("1"));
+    let r = s.post(single(1)).await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "not_ready"));
+    assert_eq!(sample(&s.metrics().await, "posecast_ready", &[]), Some(0.0));
+    s.server.warm_up().await.unwrap();
+    let r = s.get("/readyz").await;
+    assert_eq!(r.status, 200);
+    assert_eq!(r.json().unwrap()["status"], "ready");
+    assert_eq!(s.post(single(1)).await.status, 200);
+    assert_eq!(sample(&s.metrics().await, "posecast_ready", &[]), Some(1.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_finishes_requests_in_flight() {
+    let (fake, gate, _) = Fake::new("cpu");
+    let o = ServerOptions { max_batch: 1, max_sequences: 1, ..opts() };
+    let mut s = TestServer::start(Box::new(fake), None, o, true).await;
+    gate.set(true);
+    let entered = gate.entered.load(Ordering::SeqCst);
+    let bodies: Vec<String> = (0..6).map(|i| single(100 + i)).collect();
+    let want = expected_many(&bodies);
+    let mut tasks = Vec::new();
+    for body in bodies {
+        let url = s.url.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut c = Connection::open(&url).await.unwrap();
+            c.post_json("/predict", &[], body).await.unwrap()
+        }));
+    }
+    // One sequence in the blocked forward, five queued: all six are in flight.
+    wait_for("a forward and the rest queued", || {
+        gate.entered.load(Ordering::SeqCst) > entered && s.server.queue_depth() == 5
+    })
+    .await;
+    let _ = s.stop.take().unwrap().send(());
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert!(!s.task.is_finished(), "returned with requests in flight");
+    assert!(Connection::open(&s.url).await.is_err(), "still accepting after shutdown began");
+    gate.set(false);
+    for (t, want) in tasks.into_iter().zip(&want) {
+        let r = t.await.unwrap();
+        assert_eq!(r.status, 200, "{}", r.text());
+        assert_close(&r.json().unwrap(), want, 1e-5, "drained");
+    }
+    tokio::time::timeout(Duration::from_secs(20), &mut s.task).await.expect("serve returns").unwrap().unwrap();
+}
+
+#[test]
+fn the_binary_serves_logs_json_with_request_ids_and_exits_0_on_sigterm() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_posecast"))
+        .args(["serve", "--random-weights", "3", "--backend", "cpu", "--addr", "127.0.0.1:0", "--log-format", "json"])
+        .env("RUST_LOG", "info")
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let reader = std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let mut lines = Vec::new();
+    let addr = loop {
+        let line = rx.recv_timeout(Duration::from_secs(60)).expect("a `listening` log line");
+        let v: Value = serde_json::from_str(&line).unwrap_or_else(|_| panic!("not a JSON log line: {line}"));
+        lines.push(v.clone());
+        if v["fields"]["message"] == "listening" {
+            break v["fields"]["addr"].as_str().unwrap().to_string();
+        }
+    };
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let url = HttpUrl::parse(&format!("http://{addr}/")).unwrap();
+        let mut c = Connection::open(&url).await.unwrap();
+        wait_for_ready(&mut c).await;
+        let r = c.post_json("/predict", &[("x-request-id", "cli-test-42")], single(9)).await.unwrap();
+        assert_eq!(r.status, 200);
+        assert_eq!(r.header("x-request-id"), Some("cli-test-42"));
+    });
+    let status = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let exit = child.wait().unwrap();
+    reader.join().unwrap();
+    lines.extend(rx.try_iter().map(|l| serde_json::from_str::<Value>(&l).unwrap_or_else(|_| panic!("not JSON: {l}"))));
+    assert!(exit.success(), "exit status {exit:?}");
+    let request_lines: Vec<&Value> = lines.iter().filter(|v| v["fields"]["message"] == "request").collect();
+    assert!(
+        request_lines.iter().any(|v| v["span"]["request_id"] == "cli-test-42" && v["fields"]["status"] == 200),
+        "{request_lines:?}"
+    );
+    assert!(lines.iter().any(|v| v["fields"]["message"] == "SIGTERM: shutting down"));
+    assert!(lines.iter().any(|v| v["fields"]["message"] == "server stopped"));
+}
+
+async fn wait_for_ready(c: &mut Connection) {
+    let until = Instant::now() + Duration::from_secs(60);
+    while c.get("/readyz", &[]).await.unwrap().status != 200 {
+        assert!(Instant::now() < until, "not ready");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[test]
+fn the_binary_refuses_to_start_without_its_weights() {
+    let out = Command::new(env!("CARGO_BIN_EXE_posecast"))
+        .args(["serve", "--weights", "/no/such/weights.safetensors", "--addr", "127.0.0.1:0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/no/such/weights.safetensors") && err.contains("not found"), "{err}");
+}
+
+// ---------------------------------------------------------------------------------------
+// Metrics, metadata, request ids, OpenAPI
+
+/// Check Prometheus text line by line: `# HELP name text`, `# TYPE name kind`, samples
+/// `name{label="value",...} number`, each sample's family typed. Returns the families.
+fn check_prometheus_text(text: &str) -> BTreeSet<String> {
+    fn is_name(s: &str) -> bool {
+        let mut c = s.chars();
+        c.next().is_some_and(|f| f.is_ascii_alphabetic() || f == '_' || f == ':')
+            && c.all(|x| x.is_ascii_alphanumeric() || x == '_' || x == ':')
+    }
+    let mut typed = std::collections::BTreeMap::new();
+    let mut families = BTreeSet::new();
+    for line in text.lines() {
+        if line.is_empty() {
+            continue;
+        }
+        if let Some(rest) = line.strip_prefix("# HELP ") {
+            let (name, help) = rest.split_once(' ').unwrap_or((rest, ""));
+            assert!(is_name(name) && !help.is_empty(), "HELP: {line}");
+            continue;
+        }
+        if let Some(rest) = line.strip_prefix("# TYPE ") {
+            let (name, kind) = rest.split_once(' ').unwrap();
+            assert!(is_name(name), "TYPE: {line}");
+            assert!(["counter", "gauge", "histogram", "summary", "untyped"].contains(&kind), "TYPE: {line}");
+            typed.insert(name.to_string(), kind.to_string());
+            continue;
+        }
+        assert!(!line.starts_with('#'), "unknown comment: {line}");
+        let (name, rest) = match line.find(['{', ' ']) {
+            Some(i) => line.split_at(i),
+            None => panic!("sample without value: {line}"),
+        };
+        assert!(is_name(name), "sample name: {line}");
+        let value = if let Some(labels) = rest.strip_prefix('{') {
+            let close = labels.rfind('}').unwrap_or_else(|| panic!("unclosed labels: {line}"));
+            let mut l = &labels[..close];
+            while !l.is_empty() {
+                let eq = l.find("=\"").unwrap_or_else(|| panic!("label: {line}"));
+                assert!(is_name(&l[..eq]), "label name: {line}");
+                let mut end = eq + 2;
+                let bytes = l.as_bytes();
+                while bytes[end] != b'"' {
+                    end += if bytes[end] == b'\\' { 2 } else { 1 };
+                }
+                l = &l[end + 1..];
+                l = l.strip_prefix(',').unwrap_or(l);
+            }
+            &labels[close + 1..]
+        } else {
+            rest
+        };
+        let value = value.strip_prefix(' ').unwrap_or_else(|| panic!("no space before the value: {line}"));
+        let v = value.split(' ').next().unwrap();
+        assert!(v.parse::<f64>().is_ok() || ["+Inf", "-Inf", "NaN"].contains(&v), "value: {line}");
+        let family = ["_bucket", "_sum", "_count"]
+            .iter()
+            .find_map(|s| name.strip_suffix(s).filter(|f| typed.get(*f).is_some_and(|k| k == "histogram" || k == "summary")))
+            .unwrap_or(name);
+        assert!(typed.contains_key(family), "sample before its TYPE: {line}");
+        families.insert(family.to_string());
+    }
+    families
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_are_valid_prometheus_text_with_every_series() {
+    let s = TestServer::cpu(opts()).await;
+    assert_eq!(s.post(single(1)).await.status, 200);
+    assert_eq!(s.post("nope").await.status, 400);
+    let r = s.get("/metrics").await;
+    assert!(r.header("content-type").unwrap().starts_with("text/plain"));
+    let m = r.text();
+    let families = check_prometheus_text(&m);
+    for f in [
+        "posecast_http_requests_total",
+        "posecast_http_request_duration_seconds",
+        "posecast_forward_duration_seconds",
+        "posecast_batch_size",
+        "posecast_queue_depth",
+        "posecast_model_info",
+        "posecast_backend_info",
+        "posecast_ready",
+    ] {
+        assert!(families.contains(f), "{f} missing:\n{m}");
+    }
+    assert!(m.contains("# TYPE posecast_forward_duration_seconds histogram"));
+    assert!(m.contains("posecast_batch_size_bucket{le=\"+Inf\"} 2"), "{m}");
+    assert_eq!(sample(&m, "posecast_http_requests_total", &[("route", "/predict"), ("method", "POST"), ("status", "200")]), Some(1.0));
+    assert_eq!(sample(&m, "posecast_http_requests_total", &[("route", "/predict"), ("status", "400")]), Some(1.0));
+    assert_eq!(sample(&m, "posecast_http_request_duration_seconds_count", &[("route", "/predict")]), Some(2.0));
+    assert_eq!(
+        sample(&m, "posecast_model_info", &[("name", "tim-h36m-10-25"), ("input_n", "10"), ("output_n", "25")]),
+        Some(1.0)
+    );
+    assert_eq!(sample(&m, "posecast_backend_info", &[("backend", "cpu")]), Some(1.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn models_describes_the_model_and_request_ids_are_echoed() {
+    let s = TestServer::cpu(ServerOptions { requested_adapter: Some("none".into()), ..opts() }).await;
+    let r = s.get("/v1/models").await;
+    assert_eq!(r.status, 200);
+    let m = &r.json().unwrap()["models"][0];
+    assert_eq!((m["name"].as_str(), m["input_n"].as_u64(), m["output_n"].as_u64()), (Some("tim-h36m-10-25"), Some(10), Some(25)));
+    assert_eq!((m["fps"].as_u64(), m["horizon_ms"].as_u64()), (Some(25), Some(1000)));
+    let widths: Vec<u64> = m["frame_layouts"].as_array().unwrap().iter().map(|l| l["values_per_frame"].as_u64().unwrap()).collect();
+    assert_eq!(widths, vec![66, 96]);
+    assert_eq!(m["backend"], "cpu");
+    assert!(m["adapter"].as_str().unwrap().starts_with("CPU"));
+    assert_eq!(m["requested_adapter"], "none");
+
+    let mut c = s.conn().await;
+    let r = c.post_json("/predict", &[("x-request-id", "req-abc.123")], single(3)).await.unwrap();
+    assert_eq!(r.header("x-request-id"), Some("req-abc.123"));
+    let generated = c.get("/healthz", &[]).await.unwrap();
+    let id = generated.header("x-request-id").unwrap().to_string();
+    assert!(id.len() == 24 && id.chars().all(|ch| ch.is_ascii_hexdigit()), "{id}");
+    let other = c.get("/healthz", &[]).await.unwrap();
+    assert_ne!(other.header("x-request-id"), Some(id.as_str()));
+    let long = "x".repeat(200);
+    let r = c.get("/healthz", &[("x-request-id", &long)]).await.unwrap();
+    assert_ne!(r.header("x-request-id"), Some(long.as_str()));
+    // Log lines inside the handler carry the id (the in-process servers log JSON here).
+    let logs = String::from_utf8(logs().lock().unwrap().clone()).unwrap();
+    let mine: Vec<Value> =
+        logs.lines().filter_map(|l| serde_json::from_str::<Value>(l).ok()).filter(|v| v["span"]["request_id"] == "req-abc.123").collect();
+    let messages: Vec<&str> = mine.iter().filter_map(|v| v["fields"]["message"].as_str()).collect();
+    assert!(messages.contains(&"submitting") && messages.contains(&"request"), "{messages:?}");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openapi_documents_exactly_the_routes_and_statuses_served() {
+    let s = TestServer::cpu(opts()).await;
+    let r = s.get("/openapi.json").await;
+    assert_eq!(r.status, 200);
+    let doc = r.json().unwrap();
+    assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
+    let mut documented = BTreeSet::new();
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for method in item.as_object().unwrap().keys() {
+            documented.insert((method.to_uppercase(), path.clone()));
+        }
+    }
+    let routed: BTreeSet<(String, String)> = posecast::server::routes().into_iter().map(|(m, p)| (m, p.to_string())).collect();
+    assert_eq!(documented, routed);
+    // And the router really serves each documented operation.
+    let mut c = s.conn().await;
+    for (method, path) in &documented {
+        let m: axum::http::Method = method.parse().unwrap();
+        let r = c.send(m, path, &[("content-type", "application/json")], single(1).into()).await.unwrap();
+        assert!(![404, 405].contains(&r.status.as_u16()), "{method} {path}: {}", r.status);
+        let documented_statuses = doc["paths"][path][method.to_lowercase()]["responses"].as_object().unwrap();
+        assert!(documented_statuses.contains_key(r.status.as_str()), "{method} {path} answered {}", r.status);
+    }
+    let predict: BTreeSet<&str> = doc["paths"]["/predict"]["post"]["responses"].as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    for status in ["200", "400", "405", "413", "415", "422", "500", "503"] {
+        assert!(predict.contains(status), "/predict does not document {status}");
+    }
+    assert!(!predict.contains("401"), "no key configured, yet 401 documented");
+    // Every error code is in the Error schema, and every $ref resolves.
+    let codes = &doc["components"]["schemas"]["Error"]["properties"]["error"]["properties"]["code"]["enum"];
+    for (_, code) in posecast::server::ERROR_CODES {
+        assert!(codes.as_array().unwrap().contains(&json!(code)), "{code}");
+    }
+    fn refs<'a>(v: &'a Value, out: &mut Vec<&'a str>) {
+        match v {
+            Value::Object(m) => {
+                for (k, x) in m {
+                    match (k.as_str(), x) {
+                        ("$ref", Value::String(r)) => out.push(r),
+                        _ => refs(x, out),
+                    }
+                }
+            }
+            Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+            _ => {}
+        }
+    }
+    let mut all = Vec::new();
+    refs(&doc, &mut all);
+    for r in all {
+        let ptr = r.strip_prefix('#').unwrap();
+        assert!(doc.pointer(ptr).is_some(), "dangling $ref {r}");
+    }
+    // A keyed server documents its security and 401s; health stays open.
+    let keyed = TestServer::cpu(ServerOptions { api_key: Some("k".into()), ..opts() }).await;
+    let kdoc = keyed.server.openapi();
+    assert!(kdoc["paths"]["/predict"]["post"]["responses"]["401"].is_object());
+    assert_eq!(kdoc["paths"]["/healthz"]["get"]["security"], json!([]));
+    assert!(kdoc["components"]["securitySchemes"]["bearer"].is_object());
+    keyed.stop().await;
+    s.stop().await;
+}
