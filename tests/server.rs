@@ -532,7 +532,22 @@ async fn readyz_is_503_until_the_warm_up_forecast() {
     let r = s.post(single(1)).await;
     assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "not_ready"));
     assert_eq!(sample(&s.metrics().await, "posecast_ready", &[]), Some(0.0));
+    // `posecast healthcheck` (the image's HEALTHCHECK) agrees.
+    let probe = |path: &'static str| {
+        let url = format!("http://{}{path}", s.url.addr);
+        tokio::task::spawn_blocking(move || {
+            Command::new(env!("CARGO_BIN_EXE_posecast"))
+                .args(["healthcheck", "--url", &url])
+                .stderr(Stdio::null())
+                .status()
+                .unwrap()
+                .success()
+        })
+    };
+    assert!(probe("/healthz").await.unwrap());
+    assert!(!probe("/readyz").await.unwrap());
     s.server.warm_up().await.unwrap();
+    assert!(probe("/readyz").await.unwrap());
     let r = s.get("/readyz").await;
     assert_eq!(r.status, 200);
     assert_eq!(r.json().unwrap()["status"], "ready");
