@@ -272,12 +272,15 @@ async fn predict_answers_exactly_what_the_cli_prints() {
     let wpath = dir.path().join("w.safetensors");
     weights().save(&wpath, 0).unwrap();
     let backend = CpuBackend::new(&ModelWeights::load(&wpath).unwrap());
-    let s = TestServer::start(Box::new(backend), None, opts(), true).await;
+    let s = TestServer::start(Box::new(backend), None, ServerOptions { max_sequences: 32, ..opts() }, true).await;
     let requests = [
         single(11),
         json!({ "frames": sequence(12, 14, 96), "horizon_ms": 400 }).to_string(),
         json!({ "sequences": [sequence(13, 10, 66), sequence(14, 12, 96), sequence(15, 10, 66)] }).to_string(),
+        // Large enough to be parsed and answered off the runtime's workers.
+        json!({ "sequences": (0..20).map(|i| sequence(30 + i, 10, 96)).collect::<Vec<_>>() }).to_string(),
     ];
+    assert!(requests[3].len() > 64 << 10);
     for (i, body) in requests.iter().enumerate() {
         let req = dir.path().join(format!("r{i}.json"));
         std::fs::write(&req, body).unwrap();

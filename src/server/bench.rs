@@ -76,19 +76,26 @@ impl BenchReport {
             self.model, self.url, self.sequences_per_request, self.frames_per_sequence, self.values_per_frame
         );
         s.push_str(&format!(
-            "{:>5} {:>8} {:>6} {:>9} {:>11} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>12}\n",
-            "conc", "requests", "errors", "req/s", "forecasts/s", "mean ms", "p50 ms", "p90 ms", "p99 ms", "batch", "busy", "fwd fcst/s"
+            "{:>5} {:>8} {:>6} {:>9} {:>11} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>8} {:>12}\n",
+            "conc", "requests", "errors", "req/s", "forecasts/s", "mean ms", "p50 ms", "p90 ms", "p99 ms", "batch", "busy", "fwd ms", "fwd fcst/s"
         ));
         for l in &self.levels {
-            let (batch, busy, raw) = match &l.server {
-                Some(v) => (format!("{:.1}", v.mean_batch), format!("{:.0}%", 100.0 * v.forward_busy), format!("{:.0}", v.forward_forecasts_per_s)),
-                None => ("-".into(), "-".into(), "-".into()),
+            let (batch, busy, fwd, raw) = match &l.server {
+                Some(v) => (
+                    format!("{:.1}", v.mean_batch),
+                    format!("{:.0}%", 100.0 * v.forward_busy),
+                    format!("{:.3}", v.mean_forward_ms),
+                    format!("{:.0}", v.forward_forecasts_per_s),
+                ),
+                None => ("-".into(), "-".into(), "-".into(), "-".into()),
             };
             s.push_str(&format!(
-                "{:>5} {:>8} {:>6} {:>9.1} {:>11.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>7} {:>7} {:>12}\n",
-                l.concurrency, l.requests, l.errors, l.requests_per_s, l.forecasts_per_s, l.mean_ms, l.p50_ms, l.p90_ms, l.p99_ms, batch, busy, raw
+                "{:>5} {:>8} {:>6} {:>9.1} {:>11.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>7} {:>7} {:>8} {:>12}\n",
+                l.concurrency, l.requests, l.errors, l.requests_per_s, l.forecasts_per_s, l.mean_ms, l.p50_ms, l.p90_ms, l.p99_ms, batch, busy, fwd, raw
             ));
         }
+        s.push_str("batch: mean sequences per forward; busy: share of the time the model ran; fwd ms: mean forward;\n");
+        s.push_str("fwd fcst/s: forecasts per second of forward time (the raw batched speed at those batch sizes)\n");
         s
     }
 }

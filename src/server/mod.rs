@@ -266,6 +266,20 @@ fn is_json(headers: &HeaderMap) -> Result<(), ApiError> {
     }
 }
 
+/// Bodies and responses above these sizes are parsed or built on a blocking thread, so a
+/// large request never stalls the runtime's workers.
+const OFFLOAD_BODY_BYTES: usize = 64 << 10;
+const OFFLOAD_SEQUENCES: usize = 16;
+
+/// Run `f` here when it is small work, on the blocking pool when it is not.
+async fn offload<T: Send + 'static>(big: bool, f: impl FnOnce() -> T + Send + 'static) -> Result<T, ApiError> {
+    if big {
+        tokio::task::spawn_blocking(f).await.map_err(|e| ApiError::Internal(format!("worker task: {e}")))
+    } else {
+        Ok(f())
+    }
+}
+
 async fn predict(State(st): State<Arc<AppState>>, req: Request) -> Result<Response, ApiError> {
     // Counted from here until submitted, so the batcher knows this request is coming.
     let incoming = st.batcher.incoming();
@@ -275,7 +289,9 @@ async fn predict(State(st): State<Arc<AppState>>, req: Request) -> Result<Respon
     }
     let limit = st.opts.max_body_bytes;
     let body = Bytes::from_request(req, &()).await.map_err(|r| ApiError::from_body_rejection(r, limit))?;
-    let prepared = forecast::parse_request(&body, &st.model, st.opts.max_sequences)?;
+    let s = st.clone();
+    let prepared =
+        offload(body.len() > OFFLOAD_BODY_BYTES, move || forecast::parse_request(&body, &s.model, s.opts.max_sequences)).await??;
     let sequences = prepared.sequences.len();
     tracing::debug!(sequences, queued = st.batcher.queue_depth(), "submitting");
     let reply = st.batcher.submit(prepared.batch_input(), sequences).map_err(|e| match e {
@@ -290,9 +306,15 @@ async fn predict(State(st): State<Arc<AppState>>, req: Request) -> Result<Respon
         Ok(Err(e)) => return Err(ApiError::Internal(e.to_string())),
         Err(_) => return Err(ApiError::ShuttingDown),
     };
-    let per = st.model.nodes * st.model.seq_len();
-    let outputs: Vec<&[f32]> = out.chunks(per).collect();
-    Ok(Json(prepared.response(&st.model, &outputs)).into_response())
+    let s = st.clone();
+    let json = offload(sequences > OFFLOAD_SEQUENCES, move || {
+        let m = &s.model;
+        let outputs: Vec<&[f32]> = out.chunks(m.nodes * m.seq_len()).collect();
+        serde_json::to_vec(&prepared.response(m, &outputs))
+    })
+    .await?
+    .map_err(|e| ApiError::Internal(format!("serialising the response: {e}")))?;
+    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], json).into_response())
 }
 
 async fn healthz() -> Json<serde_json::Value> {
