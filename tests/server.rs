@@ -352,6 +352,20 @@ async fn sixty_four_concurrent_clients_get_their_own_forecasts_in_shared_batches
     Arc::try_unwrap(s).ok().unwrap().stop().await;
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lone_request_does_not_wait_for_max_delay() {
+    let s = TestServer::cpu(ServerOptions { max_delay: Duration::from_secs(5), ..opts() }).await;
+    for seed in 0..3 {
+        let started = Instant::now();
+        assert_eq!(s.post(single(seed)).await.status, 200);
+        assert!(started.elapsed() < Duration::from_secs(2), "waited {:?} for company", started.elapsed());
+    }
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_queue_wait_seconds_count", &[]), Some(3.0));
+    assert!(sample(&m, "posecast_queue_wait_seconds_sum", &[]).unwrap() < 1.0);
+    s.stop().await;
+}
+
 // ---------------------------------------------------------------------------------------
 // Errors
 
@@ -743,6 +757,7 @@ async fn metrics_are_valid_prometheus_text_with_every_series() {
         "posecast_forward_duration_seconds",
         "posecast_batch_size",
         "posecast_queue_depth",
+        "posecast_queue_wait_seconds",
         "posecast_model_info",
         "posecast_backend_info",
         "posecast_ready",

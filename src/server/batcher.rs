@@ -380,6 +380,9 @@ impl Worker {
         self.shared.dequeue(counted);
 
         let started = Instant::now();
+        for p in self.pending.iter().take(parts.len()).filter(|p| p.done == 0 && p.job.counted) {
+            self.shared.metrics.queue_wait.record(started.duration_since(p.job.queued_at).as_secs_f64());
+        }
         let result = self.forward(&input, batch);
         let m = &self.shared.metrics;
         m.forward_seconds.record(started.elapsed().as_secs_f64());

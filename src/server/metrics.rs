@@ -14,6 +14,7 @@ pub const HTTP_REQUESTS: &str = "posecast_http_requests_total";
 pub const HTTP_DURATION: &str = "posecast_http_request_duration_seconds";
 pub const FORWARD_DURATION: &str = "posecast_forward_duration_seconds";
 pub const BATCH_SIZE: &str = "posecast_batch_size";
+pub const QUEUE_WAIT: &str = "posecast_queue_wait_seconds";
 pub const QUEUE_DEPTH: &str = "posecast_queue_depth";
 pub const QUEUE_CAPACITY: &str = "posecast_queue_capacity";
 pub const QUEUE_REJECTIONS: &str = "posecast_queue_rejections_total";
@@ -35,6 +36,7 @@ pub struct Metrics {
     handle: PrometheusHandle,
     pub forward_seconds: Histogram,
     pub batch_size: Histogram,
+    pub queue_wait: Histogram,
     pub queue_depth: Gauge,
     pub queue_rejections: Counter,
     pub forecasts: Counter,
@@ -47,6 +49,7 @@ impl Metrics {
         let builder = PrometheusBuilder::new()
             .set_buckets_for_metric(Matcher::Full(HTTP_DURATION.into()), SECONDS_BUCKETS)
             .and_then(|b| b.set_buckets_for_metric(Matcher::Full(FORWARD_DURATION.into()), SECONDS_BUCKETS))
+            .and_then(|b| b.set_buckets_for_metric(Matcher::Full(QUEUE_WAIT.into()), SECONDS_BUCKETS))
             .and_then(|b| b.set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS));
         // Only an empty bucket list is refused, and these are constants.
         let recorder = match builder {
@@ -65,6 +68,7 @@ impl Metrics {
         describe(HTTP_DURATION, Some(Unit::Seconds), "HTTP request latency, by route.", 'h');
         describe(FORWARD_DURATION, Some(Unit::Seconds), "Model forward latency (one batch).", 'h');
         describe(BATCH_SIZE, None, "Sequences per model forward.", 'h');
+        describe(QUEUE_WAIT, Some(Unit::Seconds), "Time from a request's submission to the start of its first forward.", 'h');
         describe(QUEUE_DEPTH, None, "Sequences queued for a forward.", 'g');
         describe(QUEUE_CAPACITY, None, "Sequences the queue holds at most (--queue).", 'g');
         describe(QUEUE_REJECTIONS, None, "Requests refused with 503 because the queue was full.", 'c');
@@ -79,6 +83,7 @@ impl Metrics {
         let m = Metrics {
             forward_seconds: recorder.register_histogram(&key(FORWARD_DURATION), &METADATA),
             batch_size: recorder.register_histogram(&key(BATCH_SIZE), &METADATA),
+            queue_wait: recorder.register_histogram(&key(QUEUE_WAIT), &METADATA),
             queue_depth: recorder.register_gauge(&key(QUEUE_DEPTH), &METADATA),
             queue_rejections: recorder.register_counter(&key(QUEUE_REJECTIONS), &METADATA),
             forecasts: recorder.register_counter(&key(FORECASTS), &METADATA),

@@ -294,11 +294,14 @@ async fn predict(State(st): State<Arc<AppState>>, req: Request) -> Result<Respon
         offload(body.len() > OFFLOAD_BODY_BYTES, move || forecast::parse_request(&body, &s.model, s.opts.max_sequences)).await??;
     let sequences = prepared.sequences.len();
     tracing::debug!(sequences, queued = st.batcher.queue_depth(), "submitting");
-    let reply = st.batcher.submit(prepared.batch_input(), sequences).map_err(|e| match e {
+    let input = prepared.batch_input();
+    // No longer "on its way" once submitted: released first, so the batcher never waits for
+    // the very job it has just received.
+    drop(incoming);
+    let reply = st.batcher.submit(input, sequences).map_err(|e| match e {
         SubmitError::QueueFull => ApiError::queue_full(st.opts.queue),
         SubmitError::Closed => ApiError::ShuttingDown,
     })?;
-    drop(incoming);
     let out = match reply.await {
         Ok(Ok(out)) => out,
         Ok(Err(ForwardError::Device(m))) => return Err(ApiError::Device(m)),
