@@ -32,11 +32,16 @@ pub struct BenchOptions {
     pub api_key: Option<String>,
 }
 
+/// The server's own view of the measured window, from its `/metrics`.
 #[derive(Debug, Serialize)]
 pub struct ServerSide {
     pub forwards: u64,
     pub mean_batch: f64,
     pub mean_forward_ms: f64,
+    /// Mean time a request spent in the server (`posecast_http_request_duration_seconds`).
+    pub mean_request_ms: f64,
+    /// Mean time from submission to the start of a request's forward.
+    pub mean_queue_wait_ms: f64,
     /// Fraction of the level's time the model was running a forward.
     pub forward_busy: f64,
     /// Forecasts per second of forward time: the raw batched speed at these batch sizes.
@@ -76,25 +81,27 @@ impl BenchReport {
             self.model, self.url, self.sequences_per_request, self.frames_per_sequence, self.values_per_frame
         );
         s.push_str(&format!(
-            "{:>5} {:>8} {:>6} {:>9} {:>11} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>8} {:>12}\n",
-            "conc", "requests", "errors", "req/s", "forecasts/s", "mean ms", "p50 ms", "p90 ms", "p99 ms", "batch", "busy", "fwd ms", "fwd fcst/s"
+            "{:>5} {:>8} {:>6} {:>9} {:>11} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>8} {:>8} {:>12}\n",
+            "conc", "requests", "errors", "req/s", "forecasts/s", "mean ms", "p50 ms", "p90 ms", "p99 ms", "batch", "busy", "srv ms", "fwd ms", "fwd fcst/s"
         ));
         for l in &self.levels {
-            let (batch, busy, fwd, raw) = match &l.server {
+            let (batch, busy, srv, fwd, raw) = match &l.server {
                 Some(v) => (
                     format!("{:.1}", v.mean_batch),
                     format!("{:.0}%", 100.0 * v.forward_busy),
+                    format!("{:.3}", v.mean_request_ms),
                     format!("{:.3}", v.mean_forward_ms),
                     format!("{:.0}", v.forward_forecasts_per_s),
                 ),
-                None => ("-".into(), "-".into(), "-".into(), "-".into()),
+                None => ("-".into(), "-".into(), "-".into(), "-".into(), "-".into()),
             };
             s.push_str(&format!(
-                "{:>5} {:>8} {:>6} {:>9.1} {:>11.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>7} {:>7} {:>8} {:>12}\n",
-                l.concurrency, l.requests, l.errors, l.requests_per_s, l.forecasts_per_s, l.mean_ms, l.p50_ms, l.p90_ms, l.p99_ms, batch, busy, fwd, raw
+                "{:>5} {:>8} {:>6} {:>9.1} {:>11.1} {:>8.3} {:>8.3} {:>8.3} {:>8.3} {:>7} {:>7} {:>8} {:>8} {:>12}\n",
+                l.concurrency, l.requests, l.errors, l.requests_per_s, l.forecasts_per_s, l.mean_ms, l.p50_ms, l.p90_ms, l.p99_ms, batch, busy, srv, fwd, raw
             ));
         }
-        s.push_str("batch: mean sequences per forward; busy: share of the time the model ran; fwd ms: mean forward;\n");
+        s.push_str("server side, from its /metrics over the measured window: batch: mean sequences per forward;\n");
+        s.push_str("busy: share of the time the model ran; srv ms: mean time in the server; fwd ms: mean forward;\n");
         s.push_str("fwd fcst/s: forecasts per second of forward time (the raw batched speed at those batch sizes)\n");
         s
     }
@@ -117,6 +124,10 @@ struct Snapshot {
     forward_sum: f64,
     forward_count: f64,
     batch_sum: f64,
+    request_sum: f64,
+    request_count: f64,
+    wait_sum: f64,
+    wait_count: f64,
 }
 
 async fn snapshot(conn: &mut Connection, headers: &[(&str, &str)]) -> Option<Snapshot> {
@@ -129,6 +140,10 @@ async fn snapshot(conn: &mut Connection, headers: &[(&str, &str)]) -> Option<Sna
         forward_sum: metric_sum(&t, "posecast_forward_duration_seconds_sum"),
         forward_count: metric_sum(&t, "posecast_forward_duration_seconds_count"),
         batch_sum: metric_sum(&t, "posecast_batch_size_sum"),
+        request_sum: metric_sum(&t, "posecast_http_request_duration_seconds_sum{route=\"/predict\"}"),
+        request_count: metric_sum(&t, "posecast_http_request_duration_seconds_count{route=\"/predict\"}"),
+        wait_sum: metric_sum(&t, "posecast_queue_wait_seconds_sum"),
+        wait_count: metric_sum(&t, "posecast_queue_wait_seconds_count"),
     })
 }
 
@@ -207,7 +222,6 @@ pub async fn run(opts: BenchOptions) -> Result<BenchReport> {
     let sent = Arc::new(AtomicU64::new(0));
     let mut levels = Vec::new();
     for &c in &opts.concurrency {
-        let before = snapshot(&mut control, &headers).await;
         let level_start = Instant::now();
         let measure_from = level_start + Duration::from_secs_f64(opts.warmup_seconds);
         let deadline = measure_from + Duration::from_secs_f64(opts.seconds);
@@ -252,6 +266,11 @@ pub async fn run(opts: BenchOptions) -> Result<BenchReport> {
                 (lat, errors)
             }));
         }
+        // The server's counters over exactly the measured window.
+        tokio::time::sleep_until(measure_from.into()).await;
+        let before = snapshot(&mut control, &headers).await;
+        tokio::time::sleep_until(deadline.into()).await;
+        let after = snapshot(&mut control, &headers).await;
         let mut lat = Vec::new();
         let mut errors = 0;
         for t in tasks {
@@ -259,19 +278,21 @@ pub async fn run(opts: BenchOptions) -> Result<BenchReport> {
             lat.extend(l);
             errors += e;
         }
-        let level_seconds = level_start.elapsed().as_secs_f64();
-        let after = snapshot(&mut control, &headers).await;
         lat.sort_unstable();
         let n = lat.len() as u64;
         let mean_ms = if n > 0 { lat.iter().map(|&v| v as f64).sum::<f64>() / n as f64 / 1e3 } else { 0.0 };
         let server = match (before, after) {
             (Some(b), Some(a)) if a.forward_count > b.forward_count => {
                 let (fw, count, seqs) = (a.forward_sum - b.forward_sum, a.forward_count - b.forward_count, a.batch_sum - b.batch_sum);
+                let mean = |sum: f64, n: f64| if n > 0.0 { 1e3 * sum / n } else { 0.0 };
                 Some(ServerSide {
                     forwards: count as u64,
                     mean_batch: seqs / count,
                     mean_forward_ms: 1e3 * fw / count,
-                    forward_busy: fw / level_seconds,
+                    mean_request_ms: mean(a.request_sum - b.request_sum, a.request_count - b.request_count),
+                    mean_queue_wait_ms: mean(a.wait_sum - b.wait_sum, a.wait_count - b.wait_count),
+                    // Forwards straddling the window edges can push this a little over 1.
+                    forward_busy: (fw / opts.seconds).min(1.0),
                     forward_forecasts_per_s: if fw > 0.0 { seqs / fw } else { 0.0 },
                 })
             }
@@ -316,6 +337,7 @@ mod tests {
         let t = "# TYPE x_sum counter\nx_sum 1.5\nx_sum{a=\"b c\"} 2\nx_summary 9\nx_count 4\n";
         assert_eq!(metric_sum(t, "x_sum"), 3.5);
         assert_eq!(metric_sum(t, "x_count"), 4.0);
+        assert_eq!(metric_sum(t, "x_sum{a=\"b c\"}"), 2.0);
     }
 
     #[test]

@@ -99,6 +99,9 @@ pub struct BenchHttpArgs {
     pub sequences: usize,
     #[arg(long, env = "POSECAST_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
+    /// Client threads. One is plenty on loopback, and leaves the cores to the server.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub threads: u16,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -243,7 +246,12 @@ pub fn bench_http(args: BenchHttpArgs) -> Result<()> {
         sequences: args.sequences,
         api_key: args.api_key,
     };
-    let report = runtime()?.block_on(bench::run(opts))?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(args.threads as usize)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let report = rt.block_on(bench::run(opts))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
