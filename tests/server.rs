@@ -665,6 +665,35 @@ async fn wait_for_ready(c: &mut Connection) {
     }
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bench_http_reports_and_refuses_non_loopback_targets() {
+    let s = TestServer::cpu(opts()).await;
+    let url = format!("http://{}", s.url.addr);
+    let out = tokio::task::spawn_blocking(move || {
+        Command::new(env!("CARGO_BIN_EXE_posecast"))
+            .args(["bench-http", "--url", &url, "--concurrency", "1,4", "--seconds", "0.5", "--warmup-seconds", "0.1", "--json"])
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let levels = report["levels"].as_array().unwrap();
+    assert_eq!(levels.len(), 2);
+    for l in levels {
+        assert!(l["requests"].as_u64().unwrap() > 0 && l["errors"] == 0, "{l}");
+        assert!(l["p99_ms"].as_f64().unwrap() >= l["p50_ms"].as_f64().unwrap());
+        assert!(l["server"]["mean_batch"].as_f64().unwrap() >= 1.0, "{l}");
+    }
+    s.stop().await;
+    for url in ["http://10.1.2.3:8080", "http://192.168.0.1:80/"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_posecast")).args(["bench-http", "--url", url]).output().unwrap();
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("loopback"), "{url}");
+    }
+}
+
 #[test]
 fn the_binary_refuses_to_start_without_its_weights() {
     let out = Command::new(env!("CARGO_BIN_EXE_posecast"))
