@@ -197,6 +197,12 @@ impl Batcher {
     }
 
     fn enqueue(&self, input: Vec<f32>, n: usize, counted: bool) -> Result<Reply, SubmitError> {
+        if n == 0 && input.is_empty() {
+            // Nothing to forecast; a job without sequences would never be forwarded.
+            let (tx, rx) = oneshot::channel();
+            let _ = tx.send(Ok(Vec::new()));
+            return Ok(rx);
+        }
         if input.len() != n * self.per_in {
             // The handlers only submit validated requests; refuse rather than corrupt a batch.
             let (tx, rx) = oneshot::channel();
@@ -544,6 +550,10 @@ mod tests {
         let (b, c) = batcher(4, 3);
         let per_in = c.nodes * c.input_n;
         assert_eq!(b.submit(vec![0.0; 4 * per_in], 4).err(), Some(SubmitError::QueueFull));
+        let empty = b.submit(Vec::new(), 0).expect("answered at once").blocking_recv().expect("reply");
+        assert_eq!(empty, Ok(Vec::new()));
+        let wrong = b.submit(vec![0.0; 3], 1).expect("answered at once").blocking_recv().expect("reply");
+        assert!(matches!(wrong, Err(ForwardError::Internal(_))));
         b.close();
         assert_eq!(b.submit(vec![0.0; per_in], 1).err(), Some(SubmitError::Closed));
     }
