@@ -7,6 +7,7 @@
 //! - [`forecast`]: the request/response shared by `posecast predict` and the server.
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity.
 //! - `train` (feature `train`): the candle trainer.
+//! - [`server`]: `posecast serve`, the HTTP server with dynamic batching.
 
 pub mod backend;
 pub mod baseline;
@@ -16,10 +17,11 @@ pub mod cpu;
 pub mod data;
 pub mod eval;
 pub mod forecast;
+pub mod gpu;
 pub mod linalg;
+pub mod server;
 #[cfg(feature = "train")]
 pub mod train;
-pub mod gpu;
 pub mod weights;
 
 pub use backend::{Backend, BackendError, BackendKind};
