@@ -16,6 +16,9 @@ use crate::config::ModelConfig;
 use crate::linalg::{matmul, View};
 use crate::weights::ModelWeights;
 
+/// Batches smaller than this run on one thread.
+const SMALL_BATCH: usize = 8;
+
 /// Per-(node, feature) affine: `y = x * scale + shift`.
 struct Affine {
     scale: Vec<f32>,
@@ -111,6 +114,9 @@ impl CpuBackend {
             sc.z.resize(rows * t, 0.0);
         }
         let (h, s, y, z) = (&mut sc.h[..rows * f], &mut sc.s[..rows * f], &mut sc.y[..rows * f], &mut sc.z[..rows * t]);
+        // Below this batch, waking a second thread for each of the 50 products costs more than
+        // it saves (measured: batch 1 at 2.9 ms on one thread, 3.7 ms on two).
+        let threads = if batch < SMALL_BATCH { 1 } else { self.threads };
 
         // TIM, then the first BatchNorm + tanh. Row r = node * batch + b.
         h.par_chunks_mut(f).enumerate().for_each(|(r, out)| {
@@ -126,9 +132,9 @@ impl CpuBackend {
             // `y` and add their output to `h`, which is the residual.
             let second = i % 2 == 1;
             let src: &[f32] = if second { y } else { h };
-            matmul(s, View::new(src, rows, f), View::new(&layer.weight, f, f), false, self.threads);
+            matmul(s, View::new(src, rows, f), View::new(&layer.weight, f, f), false, threads);
             // y = A @ s, with s viewed as (nodes, batch * F).
-            matmul(y, View::new(&layer.att, k, k), View::new(s, k, batch * f), false, self.threads);
+            matmul(y, View::new(&layer.att, k, k), View::new(s, k, batch * f), false, threads);
             let affine = &layer.affine;
             let per_node = batch * f;
             // Each node's block of rows shares one row of scale and shift.
@@ -156,7 +162,7 @@ impl CpuBackend {
         }
 
         // z = h @ final.weight^T: (rows, F) x (F, T).
-        matmul(z, View::new(h, rows, f), View::new(&self.final_weight, t, f).t(), false, self.threads);
+        matmul(z, View::new(h, rows, f), View::new(&self.final_weight, t, f).t(), false, threads);
         let mut out = vec![0.0f32; batch * k * t];
         out.par_chunks_mut(k * t).enumerate().for_each(|(b, seq_out)| {
             for node in 0..k {
