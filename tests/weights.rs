@@ -30,6 +30,16 @@ fn with_tensor(w: &ModelWeights, name: &str, replacement: Option<(Dtype, Vec<usi
     safetensors::serialize(views, Some(meta)).unwrap()
 }
 
+/// The weights' tensors as written by another tool: only the given metadata, if any.
+fn serialize_plain(w: &ModelWeights, meta: Option<HashMap<String, String>>) -> Vec<u8> {
+    let tensors = w.named_tensors();
+    let views: Vec<(String, TensorView)> = tensors
+        .iter()
+        .map(|(n, s, v)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), bytemuck::cast_slice(v)).unwrap()))
+        .collect();
+    safetensors::serialize(views, meta).unwrap()
+}
+
 #[test]
 fn round_trip_keeps_every_tensor_and_the_config() {
     let w = paper_random();
@@ -65,12 +75,7 @@ fn save_and_load_from_disk() {
 #[test]
 fn config_is_inferred_from_shapes_without_metadata() {
     let w = paper_random();
-    let tensors = w.named_tensors();
-    let views: Vec<(String, TensorView)> = tensors
-        .iter()
-        .map(|(n, s, v)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), bytemuck::cast_slice(v)).unwrap()))
-        .collect();
-    let bytes = safetensors::serialize(views, None).unwrap();
+    let bytes = serialize_plain(&w, None);
     let back = ModelWeights::from_bytes(&bytes).unwrap();
     assert_eq!((back.config.input_n, back.config.output_n, back.config.nodes, back.config.blocks), (10, 25, 66, 12));
     assert_eq!(back.config.features(), 223);
@@ -152,13 +157,8 @@ fn truncated_and_foreign_files_are_errors_not_panics() {
 #[test]
 fn bad_metadata_is_reported() {
     let w = paper_random();
-    let tensors = w.named_tensors();
-    let views: Vec<(String, TensorView)> = tensors
-        .iter()
-        .map(|(n, s, v)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), bytemuck::cast_slice(v)).unwrap()))
-        .collect();
     let meta = HashMap::from([("input_n".to_string(), "ten".to_string())]);
-    let bytes = safetensors::serialize(views, Some(meta)).unwrap();
+    let bytes = serialize_plain(&w, Some(meta));
     let err = ModelWeights::from_bytes(&bytes).unwrap_err().to_string();
     assert!(err.contains("input_n") && err.contains("ten"), "{err}");
 }
