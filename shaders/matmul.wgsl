@@ -1,4 +1,5 @@
 // Tiled matrix product with a fused epilogue: the two products of every graph convolution.
+// (Uses tanh_c from tanh.wgsl, prepended when the pipeline is built.)
 //
 //   v = (A @ B)[row][col], A (m, k) row-major with row stride lda, B (k, n) with stride ldb,
 //   C (m, n) with stride ldc. Epilogue, by p.mode:
@@ -45,24 +46,6 @@ const MAX_BM: u32 = 64u;
 // [kk][row] and [kk][col]
 var<workgroup> a_tile: array<f32, 1024>;
 var<workgroup> b_tile: array<f32, 1024>;
-
-fn tanh_c(x_in: f32) -> f32 {
-    let x = clamp(x_in, -7.905311, 7.905311);
-    let x2 = x * x;
-    var n = -2.7607685e-16;
-    n = n * x2 + 2.000188e-13;
-    n = n * x2 + -8.604672e-11;
-    n = n * x2 + 5.122297e-8;
-    n = n * x2 + 1.4857224e-5;
-    n = n * x2 + 6.3726193e-4;
-    n = n * x2 + 4.8935246e-3;
-    n = n * x;
-    var d = 1.1982584e-6;
-    d = d * x2 + 1.1853471e-4;
-    d = d * x2 + 2.2684346e-3;
-    d = d * x2 + 4.893525e-3;
-    return n / d;
-}
 
 fn store_row(row: u32, col0: u32, v: vec4<f32>) {
     if (row >= p.m) {

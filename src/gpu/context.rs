@@ -9,8 +9,8 @@ use super::adapter;
 use super::GpuOptions;
 use crate::backend::BackendError;
 
-const TIM_WGSL: &str = include_str!("../../shaders/tim.wgsl");
-const MATMUL_WGSL: &str = include_str!("../../shaders/matmul.wgsl");
+const TIM_WGSL: &str = concat!(include_str!("../../shaders/tanh.wgsl"), include_str!("../../shaders/tim.wgsl"));
+const MATMUL_WGSL: &str = concat!(include_str!("../../shaders/tanh.wgsl"), include_str!("../../shaders/matmul.wgsl"));
 const FINAL_WGSL: &str = include_str!("../../shaders/final.wgsl");
 
 /// Rows per thread of the matmul variants, see `shaders/matmul.wgsl`.

@@ -129,6 +129,23 @@ fn wait(device: &wgpu::Device, index: Option<wgpu::SubmissionIndex>) -> Result<(
         .map_err(|e| BackendError::Device(format!("waiting for the GPU: {e}")))
 }
 
+/// The result of a `map_async` whose submission is complete. Its callback may not have run
+/// yet when our own wait returns: with several threads polling one device, another thread's
+/// poll can be the one that runs it. So poll until it has, within a generous bound.
+fn mapped(device: &wgpu::Device, flag: &Mutex<Option<bool>>) -> Result<bool, BackendError> {
+    let start = std::time::Instant::now();
+    loop {
+        if let Some(ok) = *flag.lock().unwrap_or_else(PoisonError::into_inner) {
+            return Ok(ok);
+        }
+        if start.elapsed() > std::time::Duration::from_secs(60) {
+            return Err(BackendError::Device("a finished buffer mapping was never reported".into()));
+        }
+        device.poll(wgpu::PollType::Poll).map_err(|e| BackendError::Device(format!("polling the GPU: {e}")))?;
+        std::thread::yield_now();
+    }
+}
+
 /// Run `f` inside out-of-memory and validation error scopes.
 fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result<T, BackendError> {
     let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
@@ -359,7 +376,7 @@ impl GpuBackend {
             });
             wait(device, None)?;
             ctx.check_health()?;
-            if *upload_done.lock().unwrap_or_else(PoisonError::into_inner) != Some(true) {
+            if !mapped(device, &upload_done)? {
                 return Err(BackendError::Device("could not map the upload buffer".into()));
             }
             acts.upload_mapped = true;
@@ -422,8 +439,8 @@ impl GpuBackend {
         });
         wait(device, Some(index))?;
         ctx.check_health()?;
-        acts.upload_mapped = *upload_done.lock().unwrap_or_else(PoisonError::into_inner) == Some(true);
-        if *read_done.lock().unwrap_or_else(PoisonError::into_inner) != Some(true) {
+        acts.upload_mapped = mapped(device, &upload_done)?;
+        if !mapped(device, &read_done)? {
             return Err(BackendError::Device("reading the output back failed".into()));
         }
         {
