@@ -106,6 +106,18 @@ pub struct ForecastResponse {
     pub sequences: Option<Vec<Vec<Vec<f32>>>>,
 }
 
+/// Whether a model can answer this request format: its nodes must be the 22 predicted
+/// Human3.6M joints x xyz. Checked once when a command or the server loads its weights.
+pub fn check_model(config: &ModelConfig) -> Result<(), String> {
+    if config.nodes != MODEL_DIM {
+        return Err(format!(
+            "model `{}` has {} nodes; the forecast API serves Human3.6M models of {MODEL_DIM} (22 joints x xyz)",
+            config.name, config.nodes
+        ));
+    }
+    Ok(())
+}
+
 /// Parse and validate a JSON body.
 pub fn parse_request(body: &[u8], config: &ModelConfig, max_sequences: usize) -> Result<Prepared, RequestError> {
     let req: ForecastRequest = serde_json::from_slice(body).map_err(|e| RequestError::MalformedJson(e.to_string()))?;

@@ -208,6 +208,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
 
 fn load_backend(weights: &PathBuf, kind: BackendKind, adapter: Option<&str>) -> Result<Box<dyn Backend>> {
     let w = ModelWeights::load(weights).with_context(|| format!("loading {}", weights.display()))?;
+    forecast::check_model(&w.config).map_err(anyhow::Error::msg)?;
     let backend = posecast::backend::open(&w, kind, adapter)?;
     tracing::info!(backend = backend.kind(), device = %backend.device_name(), model = %w.config.name, "backend ready");
     Ok(backend)

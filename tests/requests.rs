@@ -118,3 +118,12 @@ fn every_invalid_request_is_a_clear_error() {
     let err = parse_request(b"not json", model().config(), 8).unwrap_err();
     assert_eq!(err.code(), "malformed_json");
 }
+
+#[test]
+fn models_of_other_skeletons_are_refused_at_load() {
+    let mut c = ModelConfig::paper(10, 25);
+    assert!(posecast::forecast::check_model(&c).is_ok());
+    c.nodes = 45;
+    let err = posecast::forecast::check_model(&c).unwrap_err();
+    assert!(err.contains("45 nodes"), "{err}");
+}

@@ -182,6 +182,7 @@ pub fn serve(args: ServeArgs) -> Result<()> {
             ModelWeights::load(path).with_context(|| format!("loading {}", path.display()))?
         }
     };
+    crate::forecast::check_model(&weights.config).map_err(anyhow::Error::msg)?;
     let model = backend::open(&weights, args.backend, args.adapter.as_deref())?;
     tracing::info!(
         model = %weights.config.name, backend = model.kind(), adapter = %model.device_name(),
