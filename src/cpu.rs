@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::backend::{check_input, Backend, BackendError};
 use crate::config::ModelConfig;
-use crate::linalg::{matmul, View};
+use crate::linalg::{matmul, matmul_pair, Pair, View};
 use crate::weights::ModelWeights;
 
 /// Batches smaller than this run on one thread.
@@ -41,6 +41,8 @@ struct Scratch {
     s: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
+    /// The spinning helper thread for small batches, started on first use.
+    pair: Option<Pair>,
 }
 
 pub struct CpuBackend {
@@ -113,10 +115,19 @@ impl CpuBackend {
         if sc.z.len() < rows * t {
             sc.z.resize(rows * t, 0.0);
         }
-        let (h, s, y, z) = (&mut sc.h[..rows * f], &mut sc.s[..rows * f], &mut sc.y[..rows * f], &mut sc.z[..rows * t]);
-        // Below this batch, waking a second thread for each of the 50 products costs more than
-        // it saves (measured: batch 1 at 2.9 ms on one thread, 3.7 ms on two).
+        // Below this batch, waking a pool thread for each of the 50 products costs more than it
+        // saves (measured: batch 1 at 2.9 ms on one thread, 3.7 ms on two through the pool), so
+        // small batches split each product with a helper thread that spins between them.
+        if batch < SMALL_BATCH && self.threads > 1 && sc.pair.is_none() {
+            sc.pair = Pair::new().ok();
+        }
+        let pair = if batch < SMALL_BATCH { sc.pair.as_ref() } else { None };
         let threads = if batch < SMALL_BATCH { 1 } else { self.threads };
+        let mm = |dst: &mut [f32], lhs: View, rhs: View| match pair {
+            Some(p) => matmul_pair(dst, lhs, rhs, false, p),
+            None => matmul(dst, lhs, rhs, false, threads),
+        };
+        let (h, s, y, z) = (&mut sc.h[..rows * f], &mut sc.s[..rows * f], &mut sc.y[..rows * f], &mut sc.z[..rows * t]);
 
         // TIM, then the first BatchNorm + tanh. Row r = node * batch + b.
         h.par_chunks_mut(f).enumerate().for_each(|(r, out)| {
@@ -132,9 +143,9 @@ impl CpuBackend {
             // `y` and add their output to `h`, which is the residual.
             let second = i % 2 == 1;
             let src: &[f32] = if second { y } else { h };
-            matmul(s, View::new(src, rows, f), View::new(&layer.weight, f, f), false, threads);
+            mm(s, View::new(src, rows, f), View::new(&layer.weight, f, f));
             // y = A @ s, with s viewed as (nodes, batch * F).
-            matmul(y, View::new(&layer.att, k, k), View::new(s, k, batch * f), false, threads);
+            mm(y, View::new(&layer.att, k, k), View::new(s, k, batch * f));
             let affine = &layer.affine;
             let per_node = batch * f;
             // Each node's block of rows shares one row of scale and shift.
@@ -162,7 +173,7 @@ impl CpuBackend {
         }
 
         // z = h @ final.weight^T: (rows, F) x (F, T).
-        matmul(z, View::new(h, rows, f), View::new(&self.final_weight, t, f).t(), false, threads);
+        mm(z, View::new(h, rows, f), View::new(&self.final_weight, t, f).t());
         let mut out = vec![0.0f32; batch * k * t];
         out.par_chunks_mut(k * t).enumerate().for_each(|(b, seq_out)| {
             for node in 0..k {

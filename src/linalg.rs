@@ -149,5 +149,125 @@ mod tests {
         matmul(&mut one, View::new(&a, m, k), View::new(&bt, n, k).t(), true, 1);
         matmul(&mut two, View::new(&a, m, k), View::new(&bt, n, k).t(), true, 2);
         assert_eq!(one, two);
+        // The pair split gives the same too, many times over (the helper parks and wakes).
+        let pair = Pair::new().unwrap();
+        for round in 0..50 {
+            let mut three = vec![0.5; m * n];
+            matmul_pair(&mut three, View::new(&a, m, k), View::new(&bt, n, k).t(), true, &pair);
+            assert_eq!(one, three, "round {round}");
+            if round % 10 == 0 {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+        }
     }
+}
+
+/// A second thread for the small products of a low-latency forward. Waking a pool thread for
+/// each of a forward's ~50 products costs more than the products themselves at batch 1; this
+/// helper instead spins between tasks for a short while (then parks), so a task reaches it in
+/// well under a microsecond while a forward is running.
+pub struct Pair {
+    inner: std::sync::Arc<PairInner>,
+    helper: Option<std::thread::JoinHandle<()>>,
+}
+
+struct PairInner {
+    /// Incremented to publish a task; the helper runs part 1 of it.
+    generation: std::sync::atomic::AtomicU64,
+    /// The generation the helper has finished.
+    done: std::sync::atomic::AtomicU64,
+    /// `*const &(dyn Fn(usize) + Sync)` of the current task.
+    task: std::sync::atomic::AtomicPtr<()>,
+    stop: std::sync::atomic::AtomicBool,
+}
+
+/// Spin iterations before the helper parks (tens of microseconds).
+const PAIR_SPIN: u32 = 20_000;
+
+impl Pair {
+    pub fn new() -> std::io::Result<Self> {
+        use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, Ordering};
+        let inner = std::sync::Arc::new(PairInner {
+            generation: AtomicU64::new(0),
+            done: AtomicU64::new(0),
+            task: AtomicPtr::new(std::ptr::null_mut()),
+            stop: AtomicBool::new(false),
+        });
+        let shared = inner.clone();
+        let helper = std::thread::Builder::new().name("posecast-pair".into()).spawn(move || {
+            let mut seen = 0u64;
+            loop {
+                let mut spins = 0;
+                let generation = loop {
+                    let g = shared.generation.load(Ordering::Acquire);
+                    if g != seen || shared.stop.load(Ordering::Acquire) {
+                        break g;
+                    }
+                    spins += 1;
+                    if spins < PAIR_SPIN {
+                        std::hint::spin_loop();
+                    } else {
+                        // A publish after the check above unparks us, so no wake is lost.
+                        std::thread::park();
+                    }
+                };
+                if shared.stop.load(Ordering::Acquire) {
+                    return;
+                }
+                seen = generation;
+                let task = shared.task.load(Ordering::Acquire) as *const &(dyn Fn(usize) + Sync);
+                // SAFETY: `run` keeps the task alive until it has seen `done` reach this
+                // generation, and publishes the pointer before the generation (Release/Acquire).
+                let f = unsafe { &*task };
+                let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(1)));
+                shared.done.store(generation, Ordering::Release);
+            }
+        })?;
+        Ok(Pair { inner, helper: Some(helper) })
+    }
+
+    /// Run `f(0)` here and `f(1)` on the helper, and return when both are done.
+    pub fn run(&self, f: &(dyn Fn(usize) + Sync)) {
+        use std::sync::atomic::Ordering;
+        let task: &&(dyn Fn(usize) + Sync) = &f;
+        self.inner.task.store(task as *const _ as *mut (), Ordering::Release);
+        let generation = self.inner.generation.fetch_add(1, Ordering::AcqRel) + 1;
+        if let Some(h) = &self.helper {
+            h.thread().unpark();
+        }
+        f(0);
+        while self.inner.done.load(Ordering::Acquire) != generation {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+impl Drop for Pair {
+    fn drop(&mut self) {
+        self.inner.stop.store(true, std::sync::atomic::Ordering::Release);
+        if let Some(h) = self.helper.take() {
+            h.thread().unpark();
+            let _ = h.join();
+        }
+    }
+}
+
+/// [`matmul`] with the columns split between this thread and the [`Pair`]'s helper.
+pub fn matmul_pair(dst: &mut [f32], lhs: View, rhs: View, accumulate: bool, pair: &Pair) {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    assert_eq!(rhs.rows, k, "inner dimensions differ");
+    assert!(dst.len() >= m * n && lhs.fits() && rhs.fits(), "matrix view out of bounds");
+    if m == 0 || n < 32 || k == 0 {
+        return matmul(dst, lhs, rhs, accumulate, 1);
+    }
+    let half = n.div_ceil(2).next_multiple_of(16).min(n);
+    let dst_addr = dst.as_mut_ptr() as usize;
+    pair.run(&|part| {
+        let (j0, cols) = if part == 0 { (0, half) } else { (half, n - half) };
+        if cols > 0 {
+            // SAFETY: the two parts write disjoint column ranges of the (m, n) region of `dst`
+            // checked above; reads stay inside the views.
+            unsafe { gemm_raw(m, cols, k, (dst_addr as *mut f32).add(j0), n, accumulate, lhs, rhs, j0, Parallelism::None) }
+        }
+    });
 }
