@@ -194,6 +194,36 @@ fn native_gradients_equal_candle_autograd() {
     assert!(max_abs_diff(&exported.blocks[2].bn2.running_var, &cexp.blocks[2].bn2.running_var) < 1e-4);
 }
 
+/// The native engine hands its activation buffers from step to step without zeroing them, so
+/// a step must not see anything of the one before: after a larger batch, a smaller one gives
+/// what a fresh model gives.
+#[test]
+fn native_steps_reuse_buffers_without_leaking() {
+    use posecast::train::model::dropout_mask_values;
+    use posecast::train::native::NativeModel;
+    let mut c = ModelConfig::paper(10, 25);
+    c.blocks = 2;
+    let w = ModelWeights::random(&c, 5);
+    let step = |model: &mut NativeModel, batch: usize, seed: u32| {
+        let x = common::random_input(66 * batch * 10, seed);
+        let target = common::random_input(66 * batch * 35, seed + 1);
+        let masks = dropout_mask_values(&c, batch, 0.5, 9, seed as u64);
+        let pred = model.forward_train(&x, batch, &masks);
+        let (_, dpred) = model.loss(&pred, &target, batch);
+        let grads = model.backward(&x, batch, &dpred, &masks);
+        (pred, grads)
+    };
+    let mut used = NativeModel::new(&w);
+    step(&mut used, 5, 1);
+    let (pred, grads) = step(&mut used, 3, 11);
+    let (want_pred, want_grads) = step(&mut NativeModel::new(&w), 3, 11);
+    assert!(max_abs_diff(&pred, &want_pred) <= 1e-5, "prediction differs by {}", max_abs_diff(&pred, &want_pred));
+    for (i, (g, want)) in grads.iter().zip(&want_grads).enumerate() {
+        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        assert!(max_abs_diff(g, want) <= 1e-5 * scale, "parameter {i}: gradient differs by {}", max_abs_diff(g, want));
+    }
+}
+
 #[test]
 fn a_candle_checkpoint_resumes_in_the_native_engine() {
     let data = fixture();

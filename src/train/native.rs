@@ -79,6 +79,35 @@ pub fn params_from_weights(w: &ModelWeights) -> Params {
     p
 }
 
+/// Spare activation-sized buffers, handed from layer to layer and from step to step. A fresh
+/// `vec![0.0; n]` per layer and step spent about 5% of training time zeroing memory that the
+/// next product or element-wise pass overwrites in full anyway.
+#[derive(Default)]
+struct Spare(Vec<Vec<f32>>);
+
+impl Spare {
+    /// A buffer of `n` values with unspecified contents: only for outputs written in full.
+    fn take(&mut self, n: usize) -> Vec<f32> {
+        let mut v = self.0.pop().unwrap_or_default();
+        v.resize(n, 0.0);
+        v
+    }
+
+    /// A copy of `src` in a spare buffer.
+    fn copy_of(&mut self, src: &[f32]) -> Vec<f32> {
+        let mut v = self.take(src.len());
+        v.copy_from_slice(src);
+        v
+    }
+
+    fn give(&mut self, v: Vec<f32>) {
+        // A step needs only a handful at once; more would only hold memory.
+        if self.0.len() < 8 {
+            self.0.push(v);
+        }
+    }
+}
+
 /// Saved activations of one layer for the backward pass.
 #[derive(Default)]
 struct LayerCache {
@@ -101,6 +130,7 @@ pub struct NativeModel {
     bn0: LayerCache,
     layers: Vec<LayerCache>,
     h_final: Vec<f32>,
+    spare: Spare,
 }
 
 /// Batch statistics of `u` (nodes, batch, F) per (node, feature): returns xhat and 1/std, and
@@ -156,6 +186,7 @@ impl NativeModel {
             bn0: LayerCache::default(),
             layers: (0..2 * w.config.blocks).map(|_| LayerCache::default()).collect(),
             h_final: Vec::new(),
+            spare: Spare::default(),
         }
     }
 
@@ -227,18 +258,21 @@ impl NativeModel {
         });
         let (mean, var) = bn_train(&self.tim_in, k, batch, f, eps, &mut self.bn0.xhat, &mut self.bn0.invstd);
         self.update_running(0, &mean, &var, batch);
-        let mut h = vec![0f32; rows * f];
+        let mut h = std::mem::take(&mut self.bn0.act);
+        h.resize(rows * f, 0.0);
         affine_tanh(&mut h, &self.bn0.xhat, &self.params[self.idx.bn0_w()], &self.params[self.idx.bn0_b()], k, batch, f);
-        self.bn0.act = h.clone();
+        self.bn0.act = h;
 
-        let mut block_input = h;
-        let mut cur = block_input.clone();
+        let mut block_input = self.spare.copy_of(&self.bn0.act);
+        let mut cur = self.spare.copy_of(&block_input);
         for l in 0..2 * c.blocks {
             let mut cache = std::mem::take(&mut self.layers[l]);
-            cache.input = cur;
+            self.spare.give(std::mem::replace(&mut cache.input, cur));
             cache.s.resize(rows * f, 0.0);
             matmul(&mut cache.s, View::new(&cache.input, rows, f), View::new(&self.params[self.idx.gc_w(l)], f, f), false, th);
-            let mut u = vec![0f32; rows * f];
+            // The last step's activation buffer holds u, then (in place) this step's activation.
+            let mut u = std::mem::take(&mut cache.act);
+            u.resize(rows * f, 0.0);
             matmul(&mut u, View::new(&self.params[self.idx.gc_att(l)], k, k), View::new(&cache.s, k, batch * f), false, th);
             let bias = &self.params[self.idx.gc_bias(l)];
             u.par_chunks_mut(f).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b));
@@ -246,16 +280,21 @@ impl NativeModel {
             self.update_running(1 + l, &mean, &var, batch);
             let mut act = u;
             affine_tanh(&mut act, &cache.xhat, &self.params[self.idx.bn_w(l)], &self.params[self.idx.bn_b(l)], k, batch, f);
-            let mut out: Vec<f32> = act.par_iter().zip(masks[l].par_iter()).map(|(a, m)| a * m).collect();
-            cache.act = act;
+            let mut out = self.spare.take(rows * f);
+            let dropped = act.par_iter().zip(masks[l].par_iter());
             if l % 2 == 1 {
-                out.par_iter_mut().zip(block_input.par_iter()).for_each(|(o, x)| *o += x);
-                block_input = out.clone();
+                // The block's second layer: dropout and the residual connection in one pass.
+                out.par_iter_mut().zip(dropped.zip(block_input.par_iter())).for_each(|(o, ((a, m), x))| *o = a * m + x);
+                block_input.copy_from_slice(&out);
+            } else {
+                out.par_iter_mut().zip(dropped).for_each(|(o, (a, m))| *o = a * m);
             }
+            cache.act = act;
             cur = out;
             self.layers[l] = cache;
         }
-        self.h_final = cur;
+        self.spare.give(block_input);
+        self.spare.give(std::mem::replace(&mut self.h_final, cur));
         let fw = self.idx.final_w(c.blocks);
         let mut z = vec![0f32; rows * t];
         matmul(&mut z, View::new(&self.h_final, rows, f), View::new(&self.params[fw], t, f).t(), false, th);
@@ -292,7 +331,8 @@ impl NativeModel {
     }
 
     /// Backward pass from d(loss)/d(pred); returns gradients in [`Params`] order.
-    pub fn backward(&self, x: &[f32], batch: usize, dpred: &[f32], masks: &[Vec<f32>]) -> Params {
+    pub fn backward(&mut self, x: &[f32], batch: usize, dpred: &[f32], masks: &[Vec<f32>]) -> Params {
+        let mut spare = std::mem::take(&mut self.spare);
         let c = &self.config;
         let (k, f, t, n_in) = (c.nodes, c.features(), c.seq_len(), c.input_n);
         let rows = k * batch;
@@ -306,23 +346,26 @@ impl NativeModel {
                 *gb += d;
             }
         }
-        let mut dh = vec![0f32; rows * f];
+        let mut dh = spare.take(rows * f);
         matmul(&mut dh, View::new(dpred, rows, t), View::new(&self.params[fw], t, f), false, th);
 
-        // Blocks in reverse. `dh` is the gradient at the block's output.
+        // Blocks in reverse. `dh` is the gradient at the block's output, and through the
+        // residual connection also at its input.
         for blk in (0..c.blocks).rev() {
-            let residual = dh.clone();
-            let d1 = self.layer_backward(2 * blk + 1, &dh, batch, masks, &mut g);
-            let mut d0 = self.layer_backward(2 * blk, &d1, batch, masks, &mut g);
-            d0.par_iter_mut().zip(residual.par_iter()).for_each(|(a, b)| *a += b);
-            dh = d0;
+            let d1 = self.layer_backward(2 * blk + 1, &dh, batch, masks, &mut g, &mut spare);
+            let mut d0 = self.layer_backward(2 * blk, &d1, batch, masks, &mut g, &mut spare);
+            spare.give(d1);
+            d0.par_iter_mut().zip(dh.par_iter()).for_each(|(a, b)| *a += b);
+            spare.give(std::mem::replace(&mut dh, d0));
         }
 
         // First BatchNorm + tanh, then the TIM.
         let (gw, gb) = (self.idx.bn0_w(), self.idx.bn0_b());
         let mut dgamma = vec![0f32; k * f];
         let mut dbeta = vec![0f32; k * f];
-        let du = bn_tanh_backward(
+        let mut du = spare.take(rows * f);
+        bn_tanh_backward(
+            &mut du,
             &dh,
             None,
             &self.bn0.act,
@@ -355,12 +398,15 @@ impl NativeModel {
                 }
             }
         }
+        spare.give(du);
+        spare.give(dh);
+        self.spare = spare;
         g
     }
 
     /// Backward through layer l (gc, BatchNorm, tanh, dropout) given the gradient at its
     /// (masked) output; accumulates parameter gradients and returns the input gradient.
-    fn layer_backward(&self, l: usize, dout: &[f32], batch: usize, masks: &[Vec<f32>], g: &mut Params) -> Vec<f32> {
+    fn layer_backward(&self, l: usize, dout: &[f32], batch: usize, masks: &[Vec<f32>], g: &mut Params, spare: &mut Spare) -> Vec<f32> {
         let c = &self.config;
         let (k, f) = (c.nodes, c.features());
         let rows = k * batch;
@@ -369,7 +415,9 @@ impl NativeModel {
         let (bw, bb) = (self.idx.bn_w(l), self.idx.bn_b(l));
         let mut dgamma = vec![0f32; k * f];
         let mut dbeta = vec![0f32; k * f];
-        let du = bn_tanh_backward(
+        let mut du = spare.take(rows * f);
+        bn_tanh_backward(
+            &mut du,
             dout,
             Some(&masks[l]),
             &cache.act,
@@ -392,12 +440,14 @@ impl NativeModel {
         }
         // u = A @ s (s viewed (K, B*F)): dA = du @ s^T, ds = A^T @ du.
         matmul(&mut g[self.idx.gc_att(l)], View::new(&du, k, batch * f), View::new(&cache.s, k, batch * f).t(), false, th);
-        let mut ds = vec![0f32; rows * f];
+        let mut ds = spare.take(rows * f);
         matmul(&mut ds, View::new(&self.params[self.idx.gc_att(l)], k, k).t(), View::new(&du, k, batch * f), false, th);
+        spare.give(du);
         // s = X @ W: dW = X^T @ ds, dX = ds @ W^T.
         matmul(&mut g[self.idx.gc_w(l)], View::new(&cache.input, rows, f).t(), View::new(&ds, rows, f), false, th);
-        let mut dx = vec![0f32; rows * f];
+        let mut dx = spare.take(rows * f);
         matmul(&mut dx, View::new(&ds, rows, f), View::new(&self.params[self.idx.gc_w(l)], f, f).t(), false, th);
+        spare.give(ds);
         dx
     }
 }
@@ -414,10 +464,12 @@ fn affine_tanh(out: &mut [f32], xhat: &[f32], gamma: &[f32], beta: &[f32], _k: u
     });
 }
 
-/// Backward through (dropout mask) <- tanh <- affine <- batch normalisation; returns the
-/// gradient at the normalisation's input and fills d(gamma), d(beta).
+/// Backward through (dropout mask) <- tanh <- affine <- batch normalisation: writes the
+/// gradient at the normalisation's input to `du` (every element) and accumulates d(gamma),
+/// d(beta).
 #[allow(clippy::too_many_arguments)]
 fn bn_tanh_backward(
+    du: &mut [f32],
     dout: &[f32],
     mask: Option<&[f32]>,
     act: &[f32],
@@ -429,8 +481,8 @@ fn bn_tanh_backward(
     _k: usize,
     b: usize,
     f: usize,
-) -> Vec<f32> {
-    let mut du = vec![0f32; dout.len()];
+) {
+    assert_eq!(du.len(), dout.len());
     let bf = b as f32;
     du.par_chunks_mut(b * f)
         .zip(dgamma.par_chunks_mut(f).zip(dbeta.par_chunks_mut(f)))
@@ -463,7 +515,6 @@ fn bn_tanh_backward(
                 }
             }
         });
-    du
 }
 
 /// Adam on flat vectors, with clipping to a total gradient norm (as `clip_grad_norm_`).
