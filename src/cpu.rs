@@ -192,8 +192,8 @@ impl CpuBackend {
 /// AVX2 + FMA and once for the baseline, and run the best one this CPU supports. The loops
 /// are written plainly; the compiler vectorises each copy for its instruction set.
 macro_rules! dispatch_simd {
-    ($name:ident ($($arg:ident: $ty:ty),*) => $body:ident) => {
-        pub fn $name($($arg: $ty),*) {
+    ($vis:vis fn $name:ident ($($arg:ident: $ty:ty),*) => $body:ident) => {
+        $vis fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
@@ -213,6 +213,7 @@ macro_rules! dispatch_simd {
         }
     };
 }
+pub(crate) use dispatch_simd;
 
 #[inline(always)]
 fn affine_tanh_body(x: &mut [f32], scale: &[f32], shift: &[f32]) {
@@ -233,9 +234,9 @@ fn add_affine_tanh_body(acc: &mut [f32], x: &[f32], scale: &[f32], shift: &[f32]
 }
 
 // `x = tanh(x * scale + shift)`, element by element.
-dispatch_simd!(affine_tanh(x: &mut [f32], scale: &[f32], shift: &[f32]) => affine_tanh_body);
+dispatch_simd!(pub fn affine_tanh(x: &mut [f32], scale: &[f32], shift: &[f32]) => affine_tanh_body);
 // `acc += tanh(x * scale + shift)`: the second layer of a block plus its residual.
-dispatch_simd!(add_affine_tanh(acc: &mut [f32], x: &[f32], scale: &[f32], shift: &[f32]) => add_affine_tanh_body);
+dispatch_simd!(pub fn add_affine_tanh(acc: &mut [f32], x: &[f32], scale: &[f32], shift: &[f32]) => add_affine_tanh_body);
 
 /// tanh as a 13/6 rational polynomial (the form Eigen uses for float), clamped where tanh
 /// is within an ulp of 1. Accurate to a few float ulps and branch-free, so loops vectorise.

@@ -321,31 +321,31 @@ pub fn init_weights(config: &ModelConfig, seed: u64) -> ModelWeights {
 /// so a resumed run draws exactly the masks the uninterrupted run would have. One mask per
 /// tanh inside the blocks, (nodes, batch, F), already scaled by 1 / (1 - p).
 pub fn dropout_mask_values(config: &ModelConfig, batch: usize, p: f32, seed: u64, step: u64) -> Vec<Vec<f32>> {
+    use rayon::prelude::*;
     let n = config.nodes * batch * config.features();
     let keep = 1.0 / (1.0 - p);
-    let mut rng = crate::train::rng::SplitMix64::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step);
+    let stream = crate::train::rng::SplitMix64::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step);
+    // The masks take consecutive stretches of one stream; each mask jumps to its stretch, so
+    // they are drawn in parallel (this ran on one thread, with both cores' work waiting on it).
+    let draws_per_mask = if p == 0.5 { n.div_ceil(64) } else { n } as u64;
     (0..2 * config.blocks)
-        .map(|_| {
-            let mut mask = vec![keep; n];
+        .into_par_iter()
+        .map(|l| {
+            let mut rng = stream.skipped(l as u64 * draws_per_mask);
             if p == 0.0 {
-                return mask;
+                return vec![keep; n];
             }
+            let mut mask = Vec::with_capacity(n);
             if p == 0.5 {
                 // One random bit per element, applied without a branch: a branch on a random
-                // bit mispredicts half the time, and this loop (millions of elements a step,
-                // on one thread) took 7% of training time that way.
-                for chunk in mask.chunks_mut(64) {
+                // bit mispredicts half the time.
+                while mask.len() < n {
                     let bits = rng.next_u64();
-                    for (i, m) in chunk.iter_mut().enumerate() {
-                        *m *= (bits >> i & 1) as f32;
-                    }
+                    let chunk = (n - mask.len()).min(64);
+                    mask.extend((0..chunk).map(|i| keep * (bits >> i & 1) as f32));
                 }
             } else {
-                for m in mask.iter_mut() {
-                    if rng.next_f32() < p {
-                        *m = 0.0;
-                    }
-                }
+                mask.extend((0..n).map(|_| if rng.next_f32() < p { 0.0 } else { keep }));
             }
             mask
         })

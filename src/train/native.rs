@@ -133,41 +133,133 @@ pub struct NativeModel {
     spare: Spare,
 }
 
-/// Batch statistics of `u` (nodes, batch, F) per (node, feature): returns xhat and 1/std, and
-/// the biased variance (for the running estimate).
-fn bn_train(u: &[f32], k: usize, b: usize, f: usize, eps: f32, xhat: &mut Vec<f32>, invstd: &mut Vec<f32>) -> (Vec<f32>, Vec<f32>) {
-    xhat.resize(u.len(), 0.0);
+/// Dropout after a block layer's tanh: `out = act * mask (+ residual)`. The block's second
+/// layer adds the residual connection in the same pass.
+struct Dropout<'a> {
+    mask: &'a [f32],
+    residual: Option<&'a [f32]>,
+    out: &'a mut [f32],
+}
+
+/// Training-mode BatchNorm (statistics per (node, feature) over the batch), affine, tanh,
+/// and for the block layers dropout, in one pass per node over `u` (nodes, batch, F): it holds
+/// the pre-normalisation values (`bias` is added here) and is overwritten with the activation.
+/// Writes xhat and 1/std for the backward pass and returns the batch mean and biased variance
+/// (for the running estimates).
+#[allow(clippy::too_many_arguments)]
+fn bn_tanh_train(
+    u: &mut [f32],
+    bias: Option<&[f32]>,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+    (k, b, f): (usize, usize, usize),
+    xhat: &mut Vec<f32>,
+    invstd: &mut Vec<f32>,
+    dropout: Option<Dropout>,
+) -> (Vec<f32>, Vec<f32>) {
+    let len = k * b * f;
+    assert!(u.len() == len && gamma.len() == k * f && beta.len() == k * f && bias.is_none_or(|c| c.len() == f));
+    xhat.resize(len, 0.0);
     invstd.resize(k * f, 0.0);
     let mut mean = vec![0f32; k * f];
     let mut var = vec![0f32; k * f];
-    xhat.par_chunks_mut(b * f)
-        .zip(u.par_chunks(b * f))
-        .zip(invstd.par_chunks_mut(f))
-        .zip(mean.par_chunks_mut(f).zip(var.par_chunks_mut(f)))
-        .for_each(|(((xh, un), inv), (mn, vr))| {
-            for row in un.chunks(f) {
-                for (m, v) in mn.iter_mut().zip(row) {
-                    *m += v;
-                }
-            }
-            mn.iter_mut().for_each(|m| *m /= b as f32);
-            for row in un.chunks(f) {
-                for ((v, x), m) in vr.iter_mut().zip(row).zip(mn.iter()) {
-                    *v += (x - m) * (x - m);
-                }
-            }
-            vr.iter_mut().for_each(|v| *v /= b as f32);
-            for (i, v) in inv.iter_mut().zip(vr.iter()) {
-                *i = 1.0 / (v + eps).sqrt();
-            }
-            for (xr, ur) in xh.chunks_mut(f).zip(un.chunks(f)) {
-                for j in 0..f {
-                    xr[j] = (ur[j] - mn[j]) * inv[j];
-                }
-            }
+    // Split the dropout's buffers per node up front; the parallel loop takes one each.
+    let node_dropout: Vec<Option<Dropout>> = match dropout {
+        Some(Dropout { mask, residual, out }) => {
+            assert!(mask.len() == len && out.len() == len && residual.is_none_or(|r| r.len() == len));
+            out.chunks_mut(b * f)
+                .enumerate()
+                .map(|(node, out)| {
+                    let span = node * b * f..(node + 1) * b * f;
+                    Some(Dropout { mask: &mask[span.clone()], residual: residual.map(|r| &r[span]), out })
+                })
+                .collect()
+        }
+        None => (0..k).map(|_| None).collect(),
+    };
+    u.par_chunks_mut(b * f)
+        .zip(xhat.par_chunks_mut(b * f))
+        .zip(invstd.par_chunks_mut(f).zip(mean.par_chunks_mut(f).zip(var.par_chunks_mut(f))))
+        .zip(node_dropout)
+        .enumerate()
+        .for_each(|(node, (((u, xhat), (invstd, (mean, var))), dropout))| {
+            let params = node * f..(node + 1) * f;
+            bn_tanh_node(
+                BnNode { u, xhat, invstd, mean, var, bias, gamma: &gamma[params.clone()], beta: &beta[params], dropout },
+                eps,
+            )
         });
     (mean, var)
 }
+
+/// One node's share of [`bn_tanh_train`]: `u`, `xhat` (batch, F), the rest (F).
+struct BnNode<'a> {
+    u: &'a mut [f32],
+    xhat: &'a mut [f32],
+    invstd: &'a mut [f32],
+    mean: &'a mut [f32],
+    var: &'a mut [f32],
+    bias: Option<&'a [f32]>,
+    gamma: &'a [f32],
+    beta: &'a [f32],
+    dropout: Option<Dropout<'a>>,
+}
+
+/// Each statistic accumulates over the batch rows in order, and nothing is contracted into
+/// fused multiply-adds, so every instruction-set copy gives the same bits.
+#[inline(always)]
+fn bn_tanh_node_body(node: BnNode, eps: f32) {
+    let BnNode { u, xhat, invstd, mean, var, bias, gamma, beta, dropout } = node;
+    let f = mean.len();
+    let b = u.len() / f;
+    let (invstd, var, gamma, beta, xhat) = (&mut invstd[..f], &mut var[..f], &gamma[..f], &beta[..f], &mut xhat[..u.len()]);
+    for row in u.chunks_exact_mut(f) {
+        if let Some(bias) = bias {
+            for (v, c) in row.iter_mut().zip(bias) {
+                *v += c;
+            }
+        }
+        for (m, v) in mean.iter_mut().zip(row.iter()) {
+            *m += v;
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= b as f32);
+    for row in u.chunks_exact(f) {
+        for ((v, x), m) in var.iter_mut().zip(row).zip(mean.iter()) {
+            *v += (x - m) * (x - m);
+        }
+    }
+    var.iter_mut().for_each(|v| *v /= b as f32);
+    for (i, v) in invstd.iter_mut().zip(var.iter()) {
+        *i = 1.0 / (v + eps).sqrt();
+    }
+    for (ur, xr) in u.chunks_exact_mut(f).zip(xhat.chunks_exact_mut(f)) {
+        for j in 0..f {
+            xr[j] = (ur[j] - mean[j]) * invstd[j];
+            ur[j] = crate::cpu::fast_tanh(xr[j] * gamma[j] + beta[j]);
+        }
+    }
+    if let Some(Dropout { mask, residual, out }) = dropout {
+        let n = u.len();
+        let (mask, out) = (&mask[..n], &mut out[..n]);
+        match residual {
+            Some(res) => {
+                let res = &res[..n];
+                for i in 0..n {
+                    out[i] = u[i] * mask[i] + res[i];
+                }
+            }
+            None => {
+                for i in 0..n {
+                    out[i] = u[i] * mask[i];
+                }
+            }
+        }
+    }
+}
+
+crate::cpu::dispatch_simd!(fn bn_tanh_node(node: BnNode, eps: f32) => bn_tanh_node_body);
 
 impl NativeModel {
     pub fn new(w: &ModelWeights) -> Self {
@@ -256,16 +348,15 @@ impl NativeModel {
                 }
             }
         });
-        let (mean, var) = bn_train(&self.tim_in, k, batch, f, eps, &mut self.bn0.xhat, &mut self.bn0.invstd);
+        let (gw, gb) = (&self.params[self.idx.bn0_w()], &self.params[self.idx.bn0_b()]);
+        let (mean, var) = bn_tanh_train(&mut self.tim_in, None, gw, gb, eps, (k, batch, f), &mut self.bn0.xhat, &mut self.bn0.invstd, None);
         self.update_running(0, &mean, &var, batch);
-        let mut h = std::mem::take(&mut self.bn0.act);
-        h.resize(rows * f, 0.0);
-        affine_tanh(&mut h, &self.bn0.xhat, &self.params[self.idx.bn0_w()], &self.params[self.idx.bn0_b()], k, batch, f);
-        self.bn0.act = h;
+        // tim_in now holds the activation; last step's activation buffer becomes next step's tim_in.
+        std::mem::swap(&mut self.tim_in, &mut self.bn0.act);
 
-        let mut block_input = self.spare.copy_of(&self.bn0.act);
-        let mut cur = self.spare.copy_of(&block_input);
-        for l in 0..2 * c.blocks {
+        let mut cur = self.spare.copy_of(&self.bn0.act);
+        assert_eq!(masks.len(), 2 * c.blocks, "one dropout mask per block layer");
+        for (l, mask) in masks.iter().enumerate() {
             let mut cache = std::mem::take(&mut self.layers[l]);
             self.spare.give(std::mem::replace(&mut cache.input, cur));
             cache.s.resize(rows * f, 0.0);
@@ -274,26 +365,25 @@ impl NativeModel {
             let mut u = std::mem::take(&mut cache.act);
             u.resize(rows * f, 0.0);
             matmul(&mut u, View::new(&self.params[self.idx.gc_att(l)], k, k), View::new(&cache.s, k, batch * f), false, th);
-            let bias = &self.params[self.idx.gc_bias(l)];
-            u.par_chunks_mut(f).for_each(|row| row.iter_mut().zip(bias).for_each(|(v, b)| *v += b));
-            let (mean, var) = bn_train(&u, k, batch, f, eps, &mut cache.xhat, &mut cache.invstd);
-            self.update_running(1 + l, &mean, &var, batch);
-            let mut act = u;
-            affine_tanh(&mut act, &cache.xhat, &self.params[self.idx.bn_w(l)], &self.params[self.idx.bn_b(l)], k, batch, f);
             let mut out = self.spare.take(rows * f);
-            let dropped = act.par_iter().zip(masks[l].par_iter());
-            if l % 2 == 1 {
-                // The block's second layer: dropout and the residual connection in one pass.
-                out.par_iter_mut().zip(dropped.zip(block_input.par_iter())).for_each(|(o, ((a, m), x))| *o = a * m + x);
-                block_input.copy_from_slice(&out);
-            } else {
-                out.par_iter_mut().zip(dropped).for_each(|(o, (a, m))| *o = a * m);
-            }
-            cache.act = act;
+            // The block's second layer adds the block's input: the input of its first layer.
+            let residual = (l % 2 == 1).then(|| self.layers[l - 1].input.as_slice());
+            let (mean, var) = bn_tanh_train(
+                &mut u,
+                Some(&self.params[self.idx.gc_bias(l)]),
+                &self.params[self.idx.bn_w(l)],
+                &self.params[self.idx.bn_b(l)],
+                eps,
+                (k, batch, f),
+                &mut cache.xhat,
+                &mut cache.invstd,
+                Some(Dropout { mask, residual, out: &mut out }),
+            );
+            self.update_running(1 + l, &mean, &var, batch);
+            cache.act = u;
             cur = out;
             self.layers[l] = cache;
         }
-        self.spare.give(block_input);
         self.spare.give(std::mem::replace(&mut self.h_final, cur));
         let fw = self.idx.final_w(c.blocks);
         let mut z = vec![0f32; rows * t];
@@ -380,23 +470,39 @@ impl NativeModel {
         );
         g[gw] = dgamma;
         g[gb] = dbeta;
-        for (r, drow) in du.chunks(f).enumerate() {
-            let seq = &x[r * n_in..(r + 1) * n_in];
-            let mut o = c.raw_frames;
-            for (bi, bank) in c.banks.iter().enumerate() {
-                let win = &seq[n_in - bank.observed_frames..];
-                let (wi, bidx) = (self.idx.conv_w(bi), self.idx.conv_b(bi));
-                for fi in 0..bank.filters {
+        // TIM filters: each filter's gradients are its own, so filters run in parallel while
+        // every sum still runs over the rows in order.
+        let mut filters = Vec::new();
+        let mut o = c.raw_frames;
+        for (bi, bank) in c.banks.iter().enumerate() {
+            for fi in 0..bank.filters {
+                filters.push((bi, fi, o));
+                o += bank.positions();
+            }
+        }
+        let filter_grads: Vec<(Vec<f32>, f32)> = filters
+            .par_iter()
+            .map(|&(bi, _, first)| {
+                let bank = &c.banks[bi];
+                let (mut gw, mut gb) = (vec![0f32; bank.kernel_size], 0f32);
+                for (r, drow) in du.chunks(f).enumerate() {
+                    let seq = &x[r * n_in..(r + 1) * n_in];
+                    let win = &seq[n_in - bank.observed_frames..];
                     for p in 0..bank.positions() {
-                        let d = drow[o];
-                        g[bidx][fi] += d;
+                        let d = drow[first + p];
+                        gb += d;
                         for j in 0..bank.kernel_size {
-                            g[wi][fi * bank.kernel_size + j] += d * win[p + j];
+                            gw[j] += d * win[p + j];
                         }
-                        o += 1;
                     }
                 }
-            }
+                (gw, gb)
+            })
+            .collect();
+        for (&(bi, fi, _), (gw, gb)) in filters.iter().zip(filter_grads) {
+            let ks = c.banks[bi].kernel_size;
+            g[self.idx.conv_w(bi)][fi * ks..(fi + 1) * ks].copy_from_slice(&gw);
+            g[self.idx.conv_b(bi)][fi] = gb;
         }
         spare.give(du);
         spare.give(dh);
@@ -432,12 +538,7 @@ impl NativeModel {
         );
         g[bw] = dgamma;
         g[bb] = dbeta;
-        let gbias = self.idx.gc_bias(l);
-        for row in du.chunks(f) {
-            for (gv, d) in g[gbias].iter_mut().zip(row) {
-                *gv += d;
-            }
-        }
+        column_sums_into(&mut g[self.idx.gc_bias(l)], &du);
         // u = A @ s (s viewed (K, B*F)): dA = du @ s^T, ds = A^T @ du.
         matmul(&mut g[self.idx.gc_att(l)], View::new(&du, k, batch * f), View::new(&cache.s, k, batch * f).t(), false, th);
         let mut ds = spare.take(rows * f);
@@ -450,18 +551,6 @@ impl NativeModel {
         spare.give(ds);
         dx
     }
-}
-
-/// `out = tanh(xhat * gamma + beta)` with gamma, beta per (node, feature).
-fn affine_tanh(out: &mut [f32], xhat: &[f32], gamma: &[f32], beta: &[f32], _k: usize, b: usize, f: usize) {
-    out.par_chunks_mut(b * f).zip(xhat.par_chunks(b * f)).enumerate().for_each(|(node, (on, xn))| {
-        let (gm, bt) = (&gamma[node * f..(node + 1) * f], &beta[node * f..(node + 1) * f]);
-        for (orow, xrow) in on.chunks_mut(f).zip(xn.chunks(f)) {
-            for j in 0..f {
-                orow[j] = crate::cpu::fast_tanh(xrow[j] * gm[j] + bt[j]);
-            }
-        }
-    });
 }
 
 /// Backward through (dropout mask) <- tanh <- affine <- batch normalisation: writes the
@@ -517,6 +606,35 @@ fn bn_tanh_backward(
         });
 }
 
+/// `dst[j] += sum over rows of src[row][j]` (rows of `dst.len()` values), each column summed
+/// over the rows in order; columns are split between threads.
+fn column_sums_into(dst: &mut [f32], src: &[f32]) {
+    let f = dst.len();
+    const COLUMNS: usize = 64;
+    dst.par_chunks_mut(COLUMNS).enumerate().for_each(|(ci, acc)| {
+        let cols = ci * COLUMNS..ci * COLUMNS + acc.len();
+        for row in src.chunks_exact(f) {
+            for (a, v) in acc.iter_mut().zip(&row[cols.clone()]) {
+                *a += v;
+            }
+        }
+    });
+}
+
+/// Sum of squares in f64, in eight interleaved partial sums rather than one long chain of
+/// dependent additions.
+fn sum_of_squares(v: &[f32]) -> f64 {
+    let mut acc = [0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|x| (*x as f64) * (*x as f64)).sum();
+    for c in chunks {
+        for (a, x) in acc.iter_mut().zip(c) {
+            *a += (*x as f64) * (*x as f64);
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// Adam on flat vectors, with clipping to a total gradient norm (as `clip_grad_norm_`).
 pub struct NativeAdam {
     pub m: Params,
@@ -531,12 +649,13 @@ impl NativeAdam {
     }
 
     pub fn step(&mut self, params: &mut Params, grads: &mut Params, lr: f64, max_norm: Option<f64>) -> f64 {
-        let total: f64 = grads.iter().flat_map(|g| g.iter()).map(|v| (*v as f64) * (*v as f64)).sum();
-        let norm = total.sqrt();
+        // Per-tensor sums in parallel, added in tensor order: deterministic for any thread count.
+        let per_tensor: Vec<f64> = grads.par_iter().map(|g| sum_of_squares(g)).collect();
+        let norm = per_tensor.iter().sum::<f64>().sqrt();
         if let Some(max) = max_norm {
             let scale = (max / (norm + 1e-6)).min(1.0);
             if scale < 1.0 && norm.is_finite() {
-                grads.iter_mut().flat_map(|g| g.iter_mut()).for_each(|v| *v *= scale as f32);
+                grads.par_iter_mut().for_each(|g| g.iter_mut().for_each(|v| *v *= scale as f32));
             }
         }
         self.step += 1;

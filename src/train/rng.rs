@@ -2,15 +2,25 @@
 //! initialisation (cheap, and keyed so a resumed run draws the same numbers), and the epoch
 //! shuffle.
 
+#[derive(Clone, Copy)]
 pub struct SplitMix64(u64);
+
+/// SplitMix64's increment: its state after n draws is the seed plus n times this.
+const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
 
 impl SplitMix64 {
     pub fn new(seed: u64) -> Self {
         SplitMix64(seed)
     }
 
+    /// The generator as it will be after `draws` more calls of [`next_u64`](Self::next_u64):
+    /// the stream is counter based, so parts of it can be drawn in parallel.
+    pub fn skipped(self, draws: u64) -> Self {
+        SplitMix64(self.0.wrapping_add(draws.wrapping_mul(GAMMA)))
+    }
+
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        self.0 = self.0.wrapping_add(GAMMA);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
@@ -52,6 +62,18 @@ mod tests {
         assert_eq!(a, epoch_order(1000, 1, 0));
         assert_ne!(a, epoch_order(1000, 1, 1));
         assert_ne!(a, epoch_order(1000, 2, 0));
+    }
+
+    #[test]
+    fn skipping_draws_equals_drawing_them() {
+        let mut a = SplitMix64::new(11);
+        let b = a.skipped(1000);
+        for _ in 0..1000 {
+            a.next_u64();
+        }
+        let (mut a, mut b) = (a, b);
+        assert_eq!((a.next_u64(), a.next_u64()), (b.next_u64(), b.next_u64()));
+        assert_ne!(SplitMix64::new(11).skipped(1).next_u64(), SplitMix64::new(11).next_u64());
     }
 
     #[test]
