@@ -431,11 +431,7 @@ impl NativeModel {
         let fw = self.idx.final_w(c.blocks);
         // Final layer.
         matmul(&mut g[fw], View::new(dpred, rows, t).t(), View::new(&self.h_final, rows, f), false, th);
-        for row in dpred.chunks(t) {
-            for (gb, d) in g[fw + 1].iter_mut().zip(row) {
-                *gb += d;
-            }
-        }
+        column_sums_into(&mut g[fw + 1], dpred);
         let mut dh = spare.take(rows * f);
         matmul(&mut dh, View::new(dpred, rows, t), View::new(&self.params[fw], t, f), false, th);
 
