@@ -82,10 +82,10 @@ mod tests {
         // Rodrigues about z by +90 degrees maps x to y in column-vector form.
         assert!((r[1][0] - 1.0).abs() < 1e-6 && (r[0][1] + 1.0).abs() < 1e-6);
         let rt = mat_mul(&r, &[[r[0][0], r[1][0], r[2][0]], [r[0][1], r[1][1], r[2][1]], [r[0][2], r[1][2], r[2][2]]]);
-        for i in 0..3 {
-            for j in 0..3 {
+        for (i, row) in rt.iter().enumerate() {
+            for (j, value) in row.iter().enumerate() {
                 let want = if i == j { 1.0 } else { 0.0 };
-                assert!((rt[i][j] - want).abs() < 1e-6);
+                assert!((value - want).abs() < 1e-6, "R R^T [{i}][{j}] = {value}");
             }
         }
     }

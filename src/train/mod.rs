@@ -11,6 +11,7 @@
 pub mod model;
 pub mod native;
 pub mod optim;
+pub mod params;
 pub mod rng;
 
 use std::collections::BTreeMap;
@@ -31,7 +32,8 @@ use crate::data::{Dataset, Protocol, ACTIONS};
 use crate::eval;
 use crate::weights::{write_atomically, ModelWeights};
 use model::TimGcn;
-use native::{NativeAdam, NativeModel, Params};
+use native::{NativeAdam, NativeModel};
+use params::Params;
 use optim::Adam;
 
 /// Which implementation computes the training steps.
@@ -45,6 +47,8 @@ pub enum EngineKind {
 }
 
 /// A model with its optimiser, behind one interface for the training loop.
+// One per training run, so the variants' sizes (a few hundred bytes apart) do not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum Engine {
     Native(NativeModel, NativeAdam),
     Candle(TimGcn, Adam),

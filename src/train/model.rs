@@ -9,6 +9,8 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use crate::config::ModelConfig;
 use crate::weights::{BatchNorm, ConvBank, GcBlock, GraphConv, ModelWeights};
 
+use super::params::{params_from_weights, ParamIndex, Params};
+
 /// A BatchNorm1d over the flattened (node, feature) vector: trainable scale and shift, and
 /// running statistics updated outside the graph.
 pub struct Norm {
@@ -43,6 +45,8 @@ pub struct TimGcn {
     bank_select: Vec<Tensor>,
     /// (input_n, raw_frames) selection of the raw frames.
     raw_select: Tensor,
+    /// The same `Var`s as the fields above, in [`ParamIndex`] order.
+    vars: Vec<Var>,
     device: Device,
 }
 
@@ -53,17 +57,39 @@ fn var(v: &[f32], shape: &[usize], dev: &Device) -> Result<Var> {
     Var::from_tensor(&Tensor::from_slice(v, shape, dev)?)
 }
 
+/// Makes the model's `Var`s from the trainer-ordered parameters and keeps each at its
+/// position, so that [`TimGcn::vars`] has the native engine's order by construction.
+struct VarMaker<'a> {
+    params: &'a Params,
+    slots: Vec<Option<Var>>,
+    device: &'a Device,
+}
+
+impl VarMaker<'_> {
+    fn var(&mut self, i: usize, shape: &[usize]) -> Result<Var> {
+        let v = var(&self.params[i], shape, self.device)?;
+        self.slots[i] = Some(v.clone());
+        Ok(v)
+    }
+
+    fn finish(self, idx: &ParamIndex) -> Result<Vec<Var>> {
+        let named = |(i, slot): (usize, Option<Var>)| slot.ok_or_else(|| candle_core::Error::Msg(format!("{} has no place in the model", idx.name(i))));
+        self.slots.into_iter().enumerate().map(named).collect()
+    }
+}
+
 fn to_vec(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
 }
 
 impl Norm {
-    fn new(b: &BatchNorm, k: usize, f: usize, dev: &Device) -> Result<Self> {
+    /// Scale and shift from parameters `(w, b)`, the running statistics from `stats`.
+    fn new(vars: &mut VarMaker, (w, b): (usize, usize), stats: &BatchNorm, k: usize, f: usize) -> Result<Self> {
         Ok(Norm {
-            weight: var(&b.weight, &[k, 1, f], dev)?,
-            bias: var(&b.bias, &[k, 1, f], dev)?,
-            running_mean: Tensor::from_slice(&b.running_mean, (k, 1, f), dev)?,
-            running_var: Tensor::from_slice(&b.running_var, (k, 1, f), dev)?,
+            weight: vars.var(w, &[k, 1, f])?,
+            bias: vars.var(b, &[k, 1, f])?,
+            running_mean: Tensor::from_slice(&stats.running_mean, (k, 1, f), vars.device)?,
+            running_var: Tensor::from_slice(&stats.running_var, (k, 1, f), vars.device)?,
         })
     }
 
@@ -98,8 +124,9 @@ impl Norm {
 }
 
 impl Gc {
-    fn new(g: &GraphConv, k: usize, f: usize, dev: &Device) -> Result<Self> {
-        Ok(Gc { weight: var(&g.weight, &[f, f], dev)?, att: var(&g.att, &[k, k], dev)?, bias: var(&g.bias, &[1, 1, f], dev)? })
+    /// Block layer `l`'s graph convolution.
+    fn new(vars: &mut VarMaker, idx: &ParamIndex, l: usize, k: usize, f: usize) -> Result<Self> {
+        Ok(Gc { weight: vars.var(idx.gc_w(l), &[f, f])?, att: vars.var(idx.gc_att(l), &[k, k])?, bias: vars.var(idx.gc_bias(l), &[1, 1, f])? })
     }
 
     fn export(&self) -> Result<GraphConv> {
@@ -140,33 +167,38 @@ impl TimGcn {
             raw[(n_in - c.raw_frames + i) * c.raw_frames + i] = 1.0;
         }
         let raw_select = Tensor::from_vec(raw, (n_in, c.raw_frames), device)?;
+        let idx = ParamIndex::new(&c);
+        let params = params_from_weights(w);
+        let mut vars = VarMaker { params: &params, slots: vec![None; idx.len()], device };
         let mut conv_weight = Vec::new();
         let mut conv_bias = Vec::new();
-        for (bank, cw) in c.banks.iter().zip(&w.tim) {
-            conv_weight.push(var(&cw.weight, &[bank.filters, bank.kernel_size], device)?);
-            conv_bias.push(var(&cw.bias, &[bank.filters, 1], device)?);
+        for (i, bank) in c.banks.iter().enumerate() {
+            conv_weight.push(vars.var(idx.conv_w(i), &[bank.filters, bank.kernel_size])?);
+            conv_bias.push(vars.var(idx.conv_b(i), &[bank.filters, 1])?);
         }
-        let blocks = w
-            .blocks
-            .iter()
-            .map(|b| {
-                Ok(Block {
-                    gc1: Gc::new(&b.gc1, k, f, device)?,
-                    bn1: Norm::new(&b.bn1, k, f, device)?,
-                    gc2: Gc::new(&b.gc2, k, f, device)?,
-                    bn2: Norm::new(&b.bn2, k, f, device)?,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let bn1 = Norm::new(&mut vars, (idx.bn0_w(), idx.bn0_b()), &w.bn1, k, f)?;
+        let mut blocks = Vec::new();
+        for (i, b) in w.blocks.iter().enumerate() {
+            let (l1, l2) = (2 * i, 2 * i + 1);
+            blocks.push(Block {
+                gc1: Gc::new(&mut vars, &idx, l1, k, f)?,
+                bn1: Norm::new(&mut vars, (idx.bn_w(l1), idx.bn_b(l1)), &b.bn1, k, f)?,
+                gc2: Gc::new(&mut vars, &idx, l2, k, f)?,
+                bn2: Norm::new(&mut vars, (idx.bn_w(l2), idx.bn_b(l2)), &b.bn2, k, f)?,
+            });
+        }
+        let final_weight = vars.var(idx.final_w(), &[t, f])?;
+        let final_bias = vars.var(idx.final_b(), &[1, t])?;
         Ok(TimGcn {
-            bn1: Norm::new(&w.bn1, k, f, device)?,
+            bn1,
             blocks,
-            final_weight: var(&w.final_weight, &[t, f], device)?,
-            final_bias: var(&w.final_bias, &[1, t], device)?,
+            final_weight,
+            final_bias,
             conv_weight,
             conv_bias,
             bank_select,
             raw_select,
+            vars: vars.finish(&idx)?,
             device: device.clone(),
             config: c,
         })
@@ -176,26 +208,10 @@ impl TimGcn {
         &self.device
     }
 
-    /// Every trainable parameter, in a fixed order (the optimiser's and the checkpoint's).
+    /// Every trainable parameter, in [`ParamIndex`] order (the optimiser's, the checkpoint's
+    /// and the native engine's).
     pub fn vars(&self) -> Vec<Var> {
-        let mut v: Vec<Var> = Vec::new();
-        for (w, b) in self.conv_weight.iter().zip(&self.conv_bias) {
-            v.push(w.clone());
-            v.push(b.clone());
-        }
-        v.push(self.bn1.weight.clone());
-        v.push(self.bn1.bias.clone());
-        for b in &self.blocks {
-            for g in [&b.gc1, &b.gc2] {
-                v.extend([g.weight.clone(), g.att.clone(), g.bias.clone()]);
-            }
-            for n in [&b.bn1, &b.bn2] {
-                v.extend([n.weight.clone(), n.bias.clone()]);
-            }
-        }
-        v.push(self.final_weight.clone());
-        v.push(self.final_bias.clone());
-        v
+        self.vars.clone()
     }
 
     /// Running statistics, in a fixed order (for checkpoints).

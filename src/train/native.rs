@@ -11,73 +11,7 @@ use crate::config::ModelConfig;
 use crate::linalg::{matmul, View};
 use crate::weights::{BatchNorm, ConvBank, GcBlock, GraphConv, ModelWeights};
 
-/// Parameters (or gradients, or optimiser moments) as flat vectors, in the trainer's fixed
-/// order: per TIM bank weight and bias; bn1 weight, bias; per block gc1 (weight, att, bias),
-/// gc2 (weight, att, bias), bn1 (weight, bias), bn2 (weight, bias); final weight, bias.
-pub type Params = Vec<Vec<f32>>;
-
-/// Index helpers into [`Params`].
-struct Idx {
-    banks: usize,
-}
-
-impl Idx {
-    fn conv_w(&self, i: usize) -> usize {
-        2 * i
-    }
-    fn conv_b(&self, i: usize) -> usize {
-        2 * i + 1
-    }
-    fn bn0_w(&self) -> usize {
-        2 * self.banks
-    }
-    fn bn0_b(&self) -> usize {
-        2 * self.banks + 1
-    }
-    /// Layer l = 2 * block + (0 for gc1, 1 for gc2).
-    fn gc_w(&self, l: usize) -> usize {
-        self.block(l / 2) + 3 * (l % 2)
-    }
-    fn gc_att(&self, l: usize) -> usize {
-        self.gc_w(l) + 1
-    }
-    fn gc_bias(&self, l: usize) -> usize {
-        self.gc_w(l) + 2
-    }
-    fn bn_w(&self, l: usize) -> usize {
-        self.block(l / 2) + 6 + 2 * (l % 2)
-    }
-    fn bn_b(&self, l: usize) -> usize {
-        self.bn_w(l) + 1
-    }
-    fn block(&self, b: usize) -> usize {
-        2 * self.banks + 2 + 10 * b
-    }
-    fn final_w(&self, blocks: usize) -> usize {
-        self.block(blocks)
-    }
-}
-
-pub fn params_from_weights(w: &ModelWeights) -> Params {
-    let mut p: Params = Vec::new();
-    for b in &w.tim {
-        p.push(b.weight.clone());
-        p.push(b.bias.clone());
-    }
-    p.push(w.bn1.weight.clone());
-    p.push(w.bn1.bias.clone());
-    for b in &w.blocks {
-        for g in [&b.gc1, &b.gc2] {
-            p.extend([g.weight.clone(), g.att.clone(), g.bias.clone()]);
-        }
-        for n in [&b.bn1, &b.bn2] {
-            p.extend([n.weight.clone(), n.bias.clone()]);
-        }
-    }
-    p.push(w.final_weight.clone());
-    p.push(w.final_bias.clone());
-    p
-}
+use super::params::{params_from_weights, ParamIndex, Params};
 
 /// Spare activation-sized buffers, handed from layer to layer and from step to step. A fresh
 /// `vec![0.0; n]` per layer and step spent about 5% of training time zeroing memory that the
@@ -123,7 +57,7 @@ pub struct NativeModel {
     pub params: Params,
     /// Running (mean, var) of bn1, then per layer.
     pub running: Vec<(Vec<f32>, Vec<f32>)>,
-    idx: Idx,
+    idx: ParamIndex,
     threads: usize,
     // Activations of the last training forward.
     tim_in: Vec<f32>,
@@ -269,7 +203,7 @@ impl NativeModel {
             running.push((b.bn2.running_mean.clone(), b.bn2.running_var.clone()));
         }
         NativeModel {
-            idx: Idx { banks: w.config.banks.len() },
+            idx: ParamIndex::new(&w.config),
             config: w.config.clone(),
             params: params_from_weights(w),
             running,
@@ -286,9 +220,9 @@ impl NativeModel {
         let c = &self.config;
         let i = &self.idx;
         let p = &self.params;
-        let bn = |w: usize, r: &(Vec<f32>, Vec<f32>)| BatchNorm {
+        let bn = |(w, b): (usize, usize), r: &(Vec<f32>, Vec<f32>)| BatchNorm {
             weight: p[w].clone(),
-            bias: p[w + 1].clone(),
+            bias: p[b].clone(),
             running_mean: r.0.clone(),
             running_var: r.1.clone(),
         };
@@ -296,17 +230,17 @@ impl NativeModel {
         ModelWeights {
             config: c.clone(),
             tim: (0..c.banks.len()).map(|b| ConvBank { weight: p[i.conv_w(b)].clone(), bias: p[i.conv_b(b)].clone() }).collect(),
-            bn1: bn(i.bn0_w(), &self.running[0]),
+            bn1: bn((i.bn0_w(), i.bn0_b()), &self.running[0]),
             blocks: (0..c.blocks)
                 .map(|b| GcBlock {
                     gc1: gc(2 * b),
-                    bn1: bn(i.bn_w(2 * b), &self.running[1 + 2 * b]),
+                    bn1: bn((i.bn_w(2 * b), i.bn_b(2 * b)), &self.running[1 + 2 * b]),
                     gc2: gc(2 * b + 1),
-                    bn2: bn(i.bn_w(2 * b + 1), &self.running[2 + 2 * b]),
+                    bn2: bn((i.bn_w(2 * b + 1), i.bn_b(2 * b + 1)), &self.running[2 + 2 * b]),
                 })
                 .collect(),
-            final_weight: p[i.final_w(c.blocks)].clone(),
-            final_bias: p[i.final_w(c.blocks) + 1].clone(),
+            final_weight: p[i.final_w()].clone(),
+            final_bias: p[i.final_b()].clone(),
             metadata: Default::default(),
         }
     }
@@ -385,10 +319,10 @@ impl NativeModel {
             self.layers[l] = cache;
         }
         self.spare.give(std::mem::replace(&mut self.h_final, cur));
-        let fw = self.idx.final_w(c.blocks);
+        let (fw, fb) = (self.idx.final_w(), self.idx.final_b());
         let mut z = vec![0f32; rows * t];
         matmul(&mut z, View::new(&self.h_final, rows, f), View::new(&self.params[fw], t, f).t(), false, th);
-        let fb = &self.params[fw + 1];
+        let fb = &self.params[fb];
         z.par_chunks_mut(t).enumerate().for_each(|(r, row)| {
             let last = x[r * n_in + n_in - 1];
             row.iter_mut().zip(fb).for_each(|(v, b)| *v += b + last);
@@ -428,10 +362,10 @@ impl NativeModel {
         let rows = k * batch;
         let th = self.threads;
         let mut g: Params = self.params.iter().map(|p| vec![0f32; p.len()]).collect();
-        let fw = self.idx.final_w(c.blocks);
+        let (fw, fb) = (self.idx.final_w(), self.idx.final_b());
         // Final layer.
         matmul(&mut g[fw], View::new(dpred, rows, t).t(), View::new(&self.h_final, rows, f), false, th);
-        column_sums_into(&mut g[fw + 1], dpred);
+        column_sums_into(&mut g[fb], dpred);
         let mut dh = spare.take(rows * f);
         matmul(&mut dh, View::new(dpred, rows, t), View::new(&self.params[fw], t, f), false, th);
 
