@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use crate::config::ModelConfig;
 use crate::weights::{BatchNorm, ConvBank, GcBlock, GraphConv, ModelWeights};
 
-use super::params::{params_from_weights, ParamIndex, Params};
+use super::params::{trainable_values, ParamIndex};
 
 /// A BatchNorm1d over the flattened (node, feature) vector: trainable scale and shift, and
 /// running statistics updated outside the graph.
@@ -57,17 +57,17 @@ fn var(v: &[f32], shape: &[usize], dev: &Device) -> Result<Var> {
     Var::from_tensor(&Tensor::from_slice(v, shape, dev)?)
 }
 
-/// Makes the model's `Var`s from the trainer-ordered parameters and keeps each at its
+/// Makes the model's `Var`s from the trainer-ordered parameter values and keeps each at its
 /// position, so that [`TimGcn::vars`] has the native engine's order by construction.
 struct VarMaker<'a> {
-    params: &'a Params,
+    values: Vec<&'a [f32]>,
     slots: Vec<Option<Var>>,
     device: &'a Device,
 }
 
 impl VarMaker<'_> {
     fn var(&mut self, i: usize, shape: &[usize]) -> Result<Var> {
-        let v = var(&self.params[i], shape, self.device)?;
+        let v = var(self.values[i], shape, self.device)?;
         self.slots[i] = Some(v.clone());
         Ok(v)
     }
@@ -168,8 +168,7 @@ impl TimGcn {
         }
         let raw_select = Tensor::from_vec(raw, (n_in, c.raw_frames), device)?;
         let idx = ParamIndex::new(&c);
-        let params = params_from_weights(w);
-        let mut vars = VarMaker { params: &params, slots: vec![None; idx.len()], device };
+        let mut vars = VarMaker { values: trainable_values(w), slots: vec![None; idx.len()], device };
         let mut conv_weight = Vec::new();
         let mut conv_bias = Vec::new();
         for (i, bank) in c.banks.iter().enumerate() {

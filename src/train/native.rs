@@ -322,10 +322,10 @@ impl NativeModel {
         let (fw, fb) = (self.idx.final_w(), self.idx.final_b());
         let mut z = vec![0f32; rows * t];
         matmul(&mut z, View::new(&self.h_final, rows, f), View::new(&self.params[fw], t, f).t(), false, th);
-        let fb = &self.params[fb];
+        let final_bias = &self.params[fb];
         z.par_chunks_mut(t).enumerate().for_each(|(r, row)| {
             let last = x[r * n_in + n_in - 1];
-            row.iter_mut().zip(fb).for_each(|(v, b)| *v += b + last);
+            row.iter_mut().zip(final_bias).for_each(|(v, b)| *v += b + last);
         });
         z
     }

@@ -23,9 +23,14 @@ pub fn trainable_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>)> {
     expected_tensors(c).into_iter().filter(|(name, _)| is_trainable(name)).collect()
 }
 
-/// The trainable values of a model, in the trainer's order.
+/// The trainable values of a model, borrowed, in the trainer's order.
+pub fn trainable_values(w: &ModelWeights) -> Vec<&[f32]> {
+    w.named_tensors().into_iter().filter(|(name, _, _)| is_trainable(name)).map(|(_, _, v)| v).collect()
+}
+
+/// The trainable values of a model, copied, in the trainer's order.
 pub fn params_from_weights(w: &ModelWeights) -> Params {
-    w.named_tensors().into_iter().filter(|(name, _, _)| is_trainable(name)).map(|(_, _, v)| v.to_vec()).collect()
+    trainable_values(w).into_iter().map(<[f32]>::to_vec).collect()
 }
 
 /// Where each parameter sits in [`Params`]. Block layers are numbered `l = 2 * block + j`,
