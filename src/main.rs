@@ -84,6 +84,9 @@ enum Command {
         /// Row label for the reference log.
         #[arg(long, default_value = "official")]
         reference_label: String,
+        /// Add each log's mean over (up to) the last N epochs of ours that both logs have.
+        #[arg(long, default_value_t = 0, value_name = "N")]
+        mean_of_last: usize,
         /// Print Markdown instead of plain text.
         #[arg(long)]
         markdown: bool,
@@ -313,9 +316,10 @@ fn run(cli: Cli) -> Result<()> {
                 print!("{}", table.render(markdown));
             }
         }
-        Command::CompareLogs { ours, reference, ours_label, reference_label, markdown } => {
+        Command::CompareLogs { ours, reference, ours_label, reference_label, mean_of_last, markdown } => {
             let (ours, reference) = (TrainingLog::load(&ours)?, TrainingLog::load(&reference)?);
-            print!("{}", eval::compare::epoch_table(&ours, &ours_label, &reference, &reference_label, markdown)?);
+            let table = eval::compare::epoch_table(&ours, &ours_label, &reference, &reference_label, mean_of_last, markdown)?;
+            print!("{table}");
         }
         Command::Predict { weights, backend, adapter, input } => {
             let model = load_backend(&weights, backend, adapter.as_deref())?;

@@ -262,12 +262,16 @@ impl Comparison {
 }
 
 /// Epoch by epoch, two logs side by side: the average over the actions both score at every
-/// horizon, and the train loss; then the reference's final row if it runs longer.
+/// horizon, and the train loss; then the reference's final row if it runs longer. With
+/// `mean_of_last` > 0, two more rows: each log's mean over the same last epochs of ours (up to
+/// that many, only those both logs have), because one epoch's test error swings by more than the
+/// two runs differ, and a comparison of single epochs reads noise as a trend.
 pub fn epoch_table(
     ours: &TrainingLog,
     ours_label: &str,
     reference: &TrainingLog,
     reference_label: &str,
+    mean_of_last: usize,
     markdown: bool,
 ) -> Result<String, LogError> {
     let reference_ms = reference.horizons_ms();
@@ -288,11 +292,15 @@ pub fn epoch_table(
     let mut header = vec!["after epoch".to_string()];
     header.extend(horizons.iter().map(u32::to_string));
     header.push("train loss".into());
+    // One row's numbers: the action average at each horizon, then the train loss.
+    let values = |log: &TrainingLog, r: usize| {
+        let mut v = average(&log.scores(r, &actions, &horizons), horizons.len());
+        v.push(log.value(r, "t_l"));
+        v
+    };
     let row = |log: &TrainingLog, r: usize, label: &str| {
         let mut cells = vec![format!("{}, {label}", log.epoch(r))];
-        let avg = average(&log.scores(r, &actions, &horizons), horizons.len());
-        cells.extend(avg.into_iter().map(mm_cell));
-        cells.push(mm_cell(log.value(r, "t_l")));
+        cells.extend(values(log, r).into_iter().map(mm_cell));
         cells
     };
     let mut rows = Vec::new();
@@ -306,6 +314,23 @@ pub fn epoch_table(
     let ours_last = ours.epoch(ours.len() - 1);
     if reference.epoch(last) > ours_last {
         rows.push(row(reference, last, reference_label));
+    }
+    // The pairs of rows (ours, reference) for the last `mean_of_last` epochs both logs have.
+    let pairs: Vec<(usize, usize)> = (0..ours.len())
+        .rev()
+        .filter_map(|r| reference.row_of_epoch(Some(ours.epoch(r))).ok().map(|rr| (r, rr)))
+        .take(mean_of_last)
+        .collect();
+    if let (Some(&(newest, _)), Some(&(oldest, _))) = (pairs.first(), pairs.last()) {
+        let span = format!("{}-{} mean", ours.epoch(oldest), ours.epoch(newest));
+        let mean_row = |log: &TrainingLog, pick: fn(&(usize, usize)) -> usize, label: &str| {
+            let per_epoch: Vec<Vec<Option<f64>>> = pairs.iter().map(|p| values(log, pick(p))).collect();
+            let mut cells = vec![format!("{span}, {label}")];
+            cells.extend(average(&per_epoch, horizons.len() + 1).into_iter().map(mm_cell));
+            cells
+        };
+        rows.push(mean_row(ours, |p| p.0, ours_label));
+        rows.push(mean_row(reference, |p| p.1, reference_label));
     }
     let mut out = render_table(&header, &rows, 1, markdown);
     out.push('\n');
@@ -435,7 +460,7 @@ mod tests {
     fn an_epoch_table_pairs_epochs_and_adds_the_reference_final_row() {
         let ours = TrainingLog::parse(Path::new("ours.csv"), "epoch,t_l,walking3d80,eating3d80,smoking3d80\n1,31,13,11,NaN\n").expect("ours");
         let reference = TrainingLog::parse(Path::new("ref.csv"), LOG).expect("reference");
-        let md = epoch_table(&ours, "posecast", &reference, "official", true).expect("table");
+        let md = epoch_table(&ours, "posecast", &reference, "official", 0, true).expect("table");
         let lines: Vec<&str> = md.lines().collect();
         assert_eq!(lines[0], "| after epoch | 80 | train loss |");
         assert_eq!(lines[2], "| 1, posecast | 12.00 | 31.00 |");
@@ -443,6 +468,27 @@ mod tests {
         assert_eq!(lines[4], "| 2, official | 10.00 | 28.00 |");
         assert!(md.contains("the actions both logs score (2): walking, eating."), "{md}");
         let none = TrainingLog::parse(Path::new("none.csv"), "epoch,t_l,smoking3d80\n1,31,7\n").expect("parses");
-        assert!(matches!(epoch_table(&none, "a", &reference, "b", false), Err(LogError::NothingShared { .. })));
+        assert!(matches!(epoch_table(&none, "a", &reference, "b", 0, false), Err(LogError::NothingShared { .. })));
+    }
+
+    #[test]
+    fn the_mean_rows_average_the_last_epochs_both_logs_have() {
+        // Ours runs to epoch 3, the reference to 2: a mean over the last 5 can only use 1 and 2.
+        let ours = TrainingLog::parse(
+            Path::new("ours.csv"),
+            "epoch,t_l,walking3d80,eating3d80\n1,31,13,11\n2,29,12,10\n3,27,11,9\n",
+        )
+        .expect("ours");
+        let reference = TrainingLog::parse(Path::new("ref.csv"), LOG).expect("reference");
+        let md = epoch_table(&ours, "posecast", &reference, "official", 5, true).expect("table");
+        let lines: Vec<&str> = md.lines().collect();
+        // (12 + 11) / 2 and (31 + 29) / 2 for ours; (11 + 10) / 2 and (30.5 + 28) / 2 for the reference.
+        assert_eq!(lines[7], "| 1-2 mean, posecast | 11.50 | 30.00 |", "{md}");
+        assert_eq!(lines[8], "| 1-2 mean, official | 10.50 | 29.25 |", "{md}");
+        // The last 1: epoch 2 alone; 0 adds no mean rows.
+        let one = epoch_table(&ours, "posecast", &reference, "official", 1, true).expect("table");
+        assert!(one.contains("| 2-2 mean, posecast | 11.00 | 29.00 |"), "{one}");
+        let none = epoch_table(&ours, "posecast", &reference, "official", 0, true).expect("table");
+        assert!(!none.contains("mean"), "{none}");
     }
 }
