@@ -323,14 +323,15 @@ pub fn epoch_table(
         .collect();
     if let (Some(&(newest, _)), Some(&(oldest, _))) = (pairs.first(), pairs.last()) {
         let span = format!("{}-{} mean", ours.epoch(oldest), ours.epoch(newest));
-        let mean_row = |log: &TrainingLog, pick: fn(&(usize, usize)) -> usize, label: &str| {
-            let per_epoch: Vec<Vec<Option<f64>>> = pairs.iter().map(|p| values(log, pick(p))).collect();
+        let (ours_rows, reference_rows): (Vec<usize>, Vec<usize>) = pairs.into_iter().unzip();
+        let mean_row = |log: &TrainingLog, log_rows: &[usize], label: &str| {
+            let per_epoch: Vec<Vec<Option<f64>>> = log_rows.iter().map(|&r| values(log, r)).collect();
             let mut cells = vec![format!("{span}, {label}")];
             cells.extend(average(&per_epoch, horizons.len() + 1).into_iter().map(mm_cell));
             cells
         };
-        rows.push(mean_row(ours, |p| p.0, ours_label));
-        rows.push(mean_row(reference, |p| p.1, reference_label));
+        rows.push(mean_row(ours, &ours_rows, ours_label));
+        rows.push(mean_row(reference, &reference_rows, reference_label));
     }
     let mut out = render_table(&header, &rows, 1, markdown);
     out.push('\n');
