@@ -57,6 +57,8 @@ async def run(args):
         "coordinates": {"frame": "root", "units": fixture.get("units", "m"), "up": "-y"},
         "horizon_ms": args.horizon_ms,
     }
+    if args.name:
+        config["name"] = args.name
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else None
     sent_times = []
     got = {"forecasts": 0, "errors": 0, "last": None}
@@ -125,6 +127,7 @@ def main():
     p.add_argument("--fps", type=float, default=25.0, help="the rate frames are sent and stamped at")
     p.add_argument("--horizon-ms", type=int, default=1000)
     p.add_argument("--api-key")
+    p.add_argument("--name", help="the session's name, to watch it by (GET /v1/stream/watch/NAME, the live page)")
     p.add_argument("--lockstep", action="store_true", help="wait for each due frame's forecast before sending the next")
     p.add_argument("--last-out", help="write the last forecast and its POST /predict request here")
     asyncio.run(run(p.parse_args()))

@@ -453,7 +453,8 @@ async fn a_slow_consumer_gets_the_newest_forecast_and_the_rest_are_dropped_and_c
         "{} forecasts received of {due}; {before_more} were due before the last {more} frames",
         received.len()
     );
-    // Every due frame is accounted for: sent, superseded, or refused while too many were in flight.
+    // Every due frame is accounted for: sent, superseded, or replaced while it waited for the
+    // forecast in flight.
     assert_eq!(received.len() as f64 + superseded + in_flight, due);
     assert_eq!(sample(&m, "posecast_stream_forecasts_total", &[]), received.len() as f64);
     ws.close(None).await.unwrap();
@@ -552,5 +553,125 @@ async fn shutdown_sends_the_forecasts_in_flight_then_close_frames() {
     assert_eq!(got["t_ms"].as_f64(), Some(360.0), "{got}");
     assert_eq!(next_close(&mut a, Duration::from_secs(5)).await, CloseCode::Away);
     assert_eq!(next_close(&mut b, Duration::from_secs(5)).await, CloseCode::Away);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_has_one_forecast_in_flight_and_only_its_newest_due_frame_waits() {
+    let gate = Arc::new(Gate::default());
+    let backend = Gated { inner: CpuBackend::new(weights()), gate: gate.clone() };
+    let s = TestServer::start(Box::new(backend), opts()).await;
+    let mut ws = s.session(json!({})).await;
+    let frames = walk(13, 30);
+    for (k, f) in frames.iter().take(9).enumerate() {
+        send(&mut ws, &frame_msg(k as f64 * 40.0, f)).await;
+    }
+    // The first due frame's forward is held at the gate...
+    gate.set(true);
+    let entered = gate.entered.load(Ordering::SeqCst);
+    send(&mut ws, &frame_msg(360.0, &frames[9])).await;
+    for _ in 0..500 {
+        if gate.entered.load(Ordering::SeqCst) > entered {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert_eq!(gate.entered.load(Ordering::SeqCst), entered + 1, "the first due frame's forward never started");
+    // ...while 20 more frames fall due: none may reach the batcher, each replaces the one waiting.
+    for (k, f) in frames.iter().enumerate().skip(10) {
+        send(&mut ws, &frame_msg(k as f64 * 40.0, f)).await;
+    }
+    for _ in 0..500 {
+        if sample(&s.metrics().await, "posecast_stream_frames_total", &[]) == 30.0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let m = s.metrics().await;
+    assert_eq!(sample(&m, "posecast_stream_frames_total", &[]), 30.0);
+    assert_eq!(sample(&m, "posecast_queue_depth", &[]), 0.0, "a second forecast of the session was queued");
+    assert_eq!(sample(&m, "posecast_stream_forecasts_dropped_total", &[("reason", "in_flight")]), 19.0);
+    gate.set(false);
+    // The held forecast, then the newest frame's (the first may be superseded in the slot if the
+    // writer is slower than a forward); nothing of the 19 in between.
+    let last = 29.0 * 40.0;
+    let mut received = Vec::new();
+    while received.last() != Some(&last) {
+        let v = next_json(&mut ws).await;
+        assert!(v.get("error").is_none(), "{v}");
+        received.push(v["t_ms"].as_f64().unwrap());
+    }
+    assert!(received == [360.0, last] || received == [last], "{received:?}");
+    let m = s.metrics().await;
+    let superseded = sample(&m, "posecast_stream_forecasts_dropped_total", &[("reason", "superseded")]);
+    assert_eq!(received.len() as f64 + superseded, 2.0);
+    assert_eq!(gate.entered.load(Ordering::SeqCst), entered + 2, "21 due frames, two forwards");
+    ws.close(None).await.unwrap();
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_watcher_sees_the_sessions_frames_and_forecasts_and_is_closed_when_it_ends() {
+    let s = TestServer::cpu(ServerOptions { max_sessions: 4, ..opts() }).await;
+    let mut robot = s.connect().await;
+    send(&mut robot, &json!({ "name": "robot-1", "coordinates": { "units": "m" } })).await;
+    let ready = next_json(&mut robot).await;
+    let id = ready["ready"]["session"].as_str().expect("the ready message gives the session's id").to_string();
+    assert_eq!(ready["ready"]["name"], "robot-1");
+    // A second session may not take the name; the id and the name both find the first.
+    let mut other = s.connect().await;
+    send(&mut other, &json!({ "name": "robot-1" })).await;
+    let refused = next_json(&mut other).await;
+    assert_eq!(error_code(&refused), "invalid_config", "{refused}");
+    assert!(refused["error"]["message"].as_str().unwrap().contains("in use"), "{refused}");
+    let list: Value = s.http().await.get("/v1/stream/sessions", &[]).await.unwrap().json().unwrap();
+    let listed = list["sessions"].as_array().unwrap();
+    assert_eq!(listed.len(), 1, "{list}");
+    assert_eq!((listed[0]["session"].as_str(), listed[0]["name"].as_str()), (Some(id.as_str()), Some("robot-1")));
+    assert_eq!(listed[0]["config"]["coordinates"]["units"], "m");
+    let watch_url = |who: &str| format!("ws://{}/v1/stream/watch/{who}", s.addr);
+    let (mut by_name, _) = tokio_tungstenite::connect_async(watch_url("robot-1")).await.unwrap();
+    let (mut by_id, _) = tokio_tungstenite::connect_async(watch_url(&id)).await.unwrap();
+    for w in [&mut by_name, &mut by_id] {
+        let hello = next_json(w).await;
+        assert_eq!(hello["watching"]["session"].as_str(), Some(id.as_str()), "{hello}");
+        assert_eq!(hello["watching"]["config"]["name"], "robot-1");
+    }
+    // Sessions and watchers share --max-sessions (4): the robot, the session whose config was
+    // refused (still open), two watchers: one more watcher is refused.
+    match tokio_tungstenite::connect_async(watch_url(&id)).await {
+        Err(WsError::Http(resp)) => assert_eq!(resp.status(), 503),
+        other => panic!("expected a 503, got {:?}", other.map(|_| ())),
+    }
+    other.close(None).await.unwrap();
+    match tokio_tungstenite::connect_async(watch_url("robot-2")).await {
+        Err(WsError::Http(resp)) => assert_eq!(resp.status(), 404),
+        other => panic!("expected a 404, got {:?}", other.map(|_| ())),
+    }
+    // In lockstep: the robot's 10 frames and its forecast; the watchers see the same messages.
+    let frames: Vec<Vec<f64>> = walk(17, 10).into_iter().map(|f| f.iter().map(|v| v / 1000.0).collect()).collect();
+    for (k, f) in frames.iter().enumerate() {
+        send(&mut robot, &frame_msg(k as f64 * 40.0, f)).await;
+    }
+    let forecast = next_json(&mut robot).await;
+    assert_eq!(forecast["t_ms"].as_f64(), Some(360.0), "{forecast}");
+    for w in [&mut by_name, &mut by_id] {
+        for (k, f) in frames.iter().enumerate() {
+            // serde_json's parser is within an ulp, not exact: the echo may differ in the last bit.
+            assert_close(&next_json(w).await, &frame_msg(k as f64 * 40.0, f), 1e-12, &format!("frame {k}"));
+        }
+        assert_eq!(next_json(w).await, forecast);
+    }
+    let list: Value = s.http().await.get("/v1/stream/sessions", &[]).await.unwrap().json().unwrap();
+    assert_eq!((list["sessions"][0]["frames"].as_u64(), list["sessions"][0]["watchers"].as_u64()), (Some(10), Some(2)), "{list}");
+    assert_eq!(list["sessions"][0]["layout"], "h36m-22");
+    assert_eq!(sample(&s.metrics().await, "posecast_stream_watchers_open", &[]), 2.0);
+    robot.close(None).await.unwrap();
+    for w in [&mut by_name, &mut by_id] {
+        assert_eq!(next_close(w, Duration::from_secs(5)).await, CloseCode::Normal);
+    }
+    let list: Value = s.http().await.get("/v1/stream/sessions", &[]).await.unwrap().json().unwrap();
+    assert_eq!(list["sessions"], json!([]));
     s.stop().await;
 }

@@ -1,11 +1,14 @@
 // posecast's live page. Plain JavaScript, no library: a 3D skeleton on a 2D canvas (yaw and
 // pitch rotation, perspective projection), fed through the public API only:
-//   GET /v1/models, GET /v1/demo/windows[/{action}/{index}], POST /predict, WS /v1/stream.
+//   GET /v1/models, GET /v1/demo/windows[/{action}/{index}], POST /predict, WS /v1/stream,
+//   GET /v1/stream/sessions, WS /v1/stream/watch/{session}.
 // Two kinds of playback:
 //   - a window (the demo replay, or a file of exactly one request): its observed frames, then
 //     the forecast over the truth that followed; the slider is the time, the horizon marked;
 //   - live (a longer file): frames play at their rate and each new one is forecast; the slider
-//     is how far ahead the drawn forecast looks.
+//     is how far ahead the drawn forecast looks;
+//   - watched (a robot's stream session): its frames and forecasts drawn as they arrive, the
+//     slider as in live playback.
 // The page counts what it did on <body> (data-forecasts, data-frames-drawn, data-state) for
 // people and for tests/browser/run.sh.
 "use strict";
@@ -139,9 +142,9 @@ function posesNow() {
   const now = live.poses[live.index];
   let forecast = null, ahead = null;
   if (live.latest && state.t > 0) {
-    // The latest forecast looks ahead from the frame it was made at (file frames at the
-    // file's rate, forecast frames at the model's).
-    const sinceMs = ((live.index - live.latest.base) * 1000) / live.fps + state.t;
+    // The latest forecast looks ahead from the frame it was made at (file frames at their
+    // times, forecast frames at the model's rate).
+    const sinceMs = live.times[live.index] - live.times[live.latest.base] + state.t;
     forecast = live.latest.poses[Math.round(sinceMs / ms) - 1] || null;
     ahead = live.poses[live.index + Math.round((state.t * live.fps) / 1000)] || null;
   }
@@ -235,7 +238,7 @@ async function api(path, body) {
   let v = null;
   try { v = JSON.parse(text); } catch (_) { /* reported below */ }
   if (!r.ok) {
-    const m = v && v.error ? (v.error.message || v.error) : text;
+    const m = v && v.error ? (v.error.code ? `${v.error.code}: ${v.error.message}` : v.error.message || v.error) : text;
     throw new Error(`${path}: ${r.status} ${m}`);
   }
   return v;
@@ -248,24 +251,34 @@ function gotForecast() {
 }
 
 // A stream session: config first, then frames; every answer with a forecast goes to `onForecast`.
+// Resolves once the server has taken the config (its `ready`); a refused config rejects, so that
+// no frame is sent to a session without one.
 function openStream(config, onForecast) {
   return new Promise((resolve, reject) => {
     const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/v1/stream`;
     const ws = new WebSocket(url);
-    ws.onopen = () => {
-      ws.send(JSON.stringify(config));
-      resolve(ws);
-    };
-    ws.onerror = () => reject(new Error(`cannot open ${url}`));
+    let ready = false;
+    ws.onopen = () => ws.send(JSON.stringify(config));
+    ws.onerror = () => { if (!ready) reject(new Error(`cannot open ${url}`)); };
     ws.onmessage = (ev) => {
       let m;
       try { m = JSON.parse(ev.data); } catch (_) { return status(`the stream sent something that is not JSON: ${ev.data}`, true); }
+      if (!ready) {
+        if (m.ready) {
+          ready = true;
+          resolve(ws);
+        } else {
+          ws.close(1000);
+          reject(new Error(`stream: ${m.error ? `${m.error.code}: ${m.error.message}` : ev.data}`));
+        }
+        return;
+      }
       if (m.forecast) onForecast(m);
-      else if (m.error) status(`stream: ${m.error.message || JSON.stringify(m.error)}`, true);
+      else if (m.error) status(`stream: ${m.error.code ? m.error.code + ": " : ""}${m.error.message || JSON.stringify(m.error)}`, true);
     };
     ws.onclose = (ev) => {
       if (state.ws === ws) state.ws = null;
-      if (ev.code !== 1000 && ev.code !== 1005) status(`the stream closed (${ev.code} ${ev.reason || ""})`, ev.code !== 1001);
+      if (ready && ev.code !== 1000 && ev.code !== 1005) status(`the stream closed (${ev.code} ${ev.reason || ""})`, ev.code !== 1001);
     };
   });
 }
@@ -337,7 +350,8 @@ function startLive(raw, request) {
   const poses = raw.map((f) => toPose(f, layout, request.coordinates));
   const root = poses.find((p) => p && p[0]) || null;
   centre = root ? [root[0][0], root[0][1] - 100, root[0][2]] : [0, -100, 0];
-  state.live = { raw, poses, layout, request, fps, index: 0, latest: null, inFlight: false, sent: 0 };
+  const times = raw.map((_, i) => (i * 1000) / fps);
+  state.live = { raw, poses, times, layout, request, fps, index: 0, latest: null, inFlight: false, sent: 0 };
   setRange(0, state.model.horizon_ms, Math.min(400, state.model.horizon_ms));
   closeStream();
   if (transport() === "stream") {
@@ -356,10 +370,17 @@ function startLive(raw, request) {
   status(`${raw.length} frames at ${fps} fps (${layout}), forecast as they play`);
 }
 
+// Frames at `fps` whose span covers the model's input (the server's resample::frames_needed):
+// input_n at the model's rate, more at a faster one.
+function framesNeeded(fps) {
+  const spanMs = ((state.model.input_n - 1) * 1000) / state.model.fps;
+  return Math.ceil((spanMs * fps) / 1000 - 1e-9) + 1;
+}
+
 function liveStep() {
   const live = state.live;
   const i = live.index;
-  const n = state.model.input_n;
+  const n = framesNeeded(live.fps);
   if (transport() === "stream") {
     if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify({ t_ms: (i * 1000) / live.fps, frame: live.raw[i] }));
     return;
@@ -402,7 +423,7 @@ function tick(now) {
         document.body.dataset.state = "done";
         onWindowEnd();
       }
-    } else if (state.live) {
+    } else if (state.live && !state.live.watched) {
       state.liveClock += dt;
       const step = 1000 / state.live.fps;
       while (state.liveClock >= step && state.live.index < state.live.raw.length - 1) {
@@ -482,7 +503,7 @@ function fromFile(text) {
 
 async function playFile(text) {
   const { raw, request } = fromFile(text);
-  const n = state.model.input_n;
+  const n = framesNeeded(request.fps || state.model.fps);
   if (raw.length <= n) {
     // One request: its observed frames, then its forecast; no truth to compare with.
     state.mode = "window";
@@ -503,12 +524,99 @@ async function playFile(text) {
   }
 }
 
+// A robot's stream session, watched: GET /v1/stream/watch/{session} sends the session's config,
+// then every frame it takes and every forecast it is sent. Frames kept at most.
+const WATCH_KEEP = 3000;
+async function fillSessions() {
+  const list = (await api("/v1/stream/sessions")).sessions;
+  const sel = $("sessions");
+  const was = sel.value;
+  sel.innerHTML = "";
+  for (const x of list) {
+    const o = document.createElement("option");
+    o.value = x.name || x.session;
+    o.textContent = `${x.name || "session " + x.session}: ${x.frames} frames${x.layout ? ", " + x.layout : ""}`;
+    sel.appendChild(o);
+  }
+  if ([...sel.options].some((o) => o.value === was)) sel.value = was;
+  return list;
+}
+
+function watchSession(session) {
+  closeStream();
+  const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/v1/stream/watch/${encodeURIComponent(session)}`;
+  const ws = new WebSocket(url);
+  state.ws = ws;
+  state.mode = "live";
+  state.frameMs = 1000 / state.model.fps;
+  state.live = { raw: [], poses: [], times: [], layout: null, request: {}, fps: state.model.fps, index: 0, latest: null, watched: true };
+  setRange(0, state.model.horizon_ms, Math.min(400, state.model.horizon_ms));
+  state.playing = true;
+  document.body.dataset.state = "watching";
+  status(`watching ${session}: waiting for frames`);
+  ws.onerror = () => status(`cannot watch ${session} (${url})`, true);
+  ws.onmessage = (ev) => {
+    let m;
+    try { m = JSON.parse(ev.data); } catch (_) { return status(`the watch sent something that is not JSON: ${ev.data}`, true); }
+    const live = state.live;
+    if (!live || !live.watched || state.ws !== ws) return;
+    if (m.watching) {
+      const c = m.watching.config || {};
+      live.layout = c.layout || m.watching.layout || null;
+      if (c.coordinates) live.request.coordinates = c.coordinates;
+      if (c.fps) live.fps = c.fps;
+    } else if (m.frame) {
+      if (!live.layout) live.layout = layoutOf(m.frame);
+      live.poses.push(toPose(m.frame, live.layout, live.request.coordinates));
+      live.times.push(m.t_ms);
+      if (live.poses.length > WATCH_KEEP) {
+        const cut = live.poses.length - WATCH_KEEP;
+        live.poses.splice(0, cut);
+        live.times.splice(0, cut);
+        if (live.latest) live.latest.base -= cut;
+        if (live.latest && live.latest.base < 0) live.latest = null;
+      }
+      live.index = live.poses.length - 1;
+      const p = live.poses[live.index];
+      if (p && p[0] && live.poses.length === 1) centre = [p[0][0], p[0][1] - 100, p[0][2]];
+      document.body.dataset.framesReceived = String(live.poses.length);
+      status(`watching ${session}: ${live.poses.length} frames (${live.layout})`);
+    } else if (m.forecast) {
+      let base = live.times.length - 1;
+      while (base > 0 && live.times[base] > m.t_ms) base--;
+      live.latest = { base, poses: (m.forecast.frames || []).map((f) => toPose(f, live.layout, live.request.coordinates)) };
+      gotForecast();
+    }
+  };
+  ws.onclose = (ev) => {
+    if (state.ws === ws) state.ws = null;
+    document.body.dataset.state = "done";
+    status(ev.code === 1000 ? `${session}: the session ended` : `the watch closed (${ev.code} ${ev.reason || ""})`, ev.code !== 1000 && ev.code !== 1001);
+  };
+}
+
+// Wait (up to `seconds`) until `session` is listed, then watch it.
+async function watchWhenListed(session, seconds) {
+  for (let i = 0; i < seconds * 2; i++) {
+    const list = await fillSessions();
+    if (list.some((x) => x.name === session || x.session === session)) {
+      $("sessions").value = session;
+      return watchSession(session);
+    }
+    await new Promise((r) => setTimeout(r, 500));
+  }
+  status(`no session ${session} within ${seconds} s`, true);
+}
+
 // --- controls ------------------------------------------------------------------------------
 function wire() {
   $("play").onclick = () => {
     const source = document.querySelector("input[name=source]:checked").value;
     if (source === "demo") playDemo($("action").value, Number($("window").value)).catch((e) => status(e.message, true));
-    else if (state.lastFile) playFile(state.lastFile).catch((e) => status(e.message, true));
+    else if (source === "watch") {
+      if ($("sessions").value) watchSession($("sessions").value);
+      else status("no stream session to watch: refresh the list once a robot streams", true);
+    } else if (state.lastFile) playFile(state.lastFile).catch((e) => status(e.message, true));
     else status("drop a file first", true);
   };
   $("pause").onclick = () => {
@@ -522,6 +630,7 @@ function wire() {
     if (state.mode === "window") state.playing = false;
   };
   $("action").onchange = fillWindows;
+  $("refresh").onclick = () => fillSessions().catch((e) => status(e.message, true));
   const drop = $("drop");
   const take = (file) => file.text().then((t) => {
     state.lastFile = t;
@@ -579,6 +688,11 @@ async function start() {
   if (document.body.dataset.state === "idle") document.body.dataset.state = "ready";
   state.last = performance.now();
   loop();
+  fillSessions().catch(() => {});
+  if (params.get("autoplay") === "watch" && params.get("session")) {
+    document.querySelector("input[name=source][value=watch]").checked = true;
+    watchWhenListed(params.get("session"), 30).catch((e) => status(e.message, true));
+  }
   if (params.get("autoplay") === "demo" && state.demo.available) {
     if (params.get("loop") === "0") $("loop").checked = false;
     playDemo(sel.value, Number($("window").value)).catch((e) => status(e.message, true));

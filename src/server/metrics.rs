@@ -27,6 +27,7 @@ pub const BACKEND_INFO: &str = "posecast_backend_info";
 pub const CONNECTIONS_OPEN: &str = "posecast_connections_open";
 pub const CONNECTIONS_CLOSED: &str = "posecast_connections_closed_total";
 pub const STREAM_SESSIONS_OPEN: &str = "posecast_stream_sessions_open";
+pub const STREAM_WATCHERS_OPEN: &str = "posecast_stream_watchers_open";
 pub const STREAM_SESSIONS_CLOSED: &str = "posecast_stream_sessions_closed_total";
 pub const STREAM_FRAMES: &str = "posecast_stream_frames_total";
 pub const STREAM_FORECASTS: &str = "posecast_stream_forecasts_total";
@@ -51,6 +52,7 @@ pub struct Metrics {
     ready: Gauge,
     connections_open: Gauge,
     pub stream_sessions_open: Gauge,
+    pub stream_watchers_open: Gauge,
     /// Frames a session took into its history.
     pub stream_frames: Counter,
     /// Forecasts a session sent to its client.
@@ -94,6 +96,12 @@ impl Metrics {
         describe(CONNECTIONS_OPEN, None, "Client connections open now (at most --max-connections).", 'g');
         describe(STREAM_SESSIONS_OPEN, None, "Streaming sessions (GET /v1/stream) open now (at most --max-sessions).", 'g');
         describe(
+            STREAM_WATCHERS_OPEN,
+            None,
+            "Watchers of streaming sessions (GET /v1/stream/watch/{session}) open now; with the sessions, at most --max-sessions.",
+            'g',
+        );
+        describe(
             STREAM_SESSIONS_CLOSED,
             None,
             "Streaming sessions ended, by reason: client (closed by it), idle_timeout, shutdown, error (the socket failed), too_many_sessions (refused with 503).",
@@ -104,7 +112,7 @@ impl Metrics {
         describe(
             STREAM_DROPPED,
             None,
-            "Streaming forecasts never sent, by reason: superseded (a newer one replaced it before a slow client read it), in_flight (the session already had its most forecasts in flight).",
+            "Streaming forecasts never sent, by reason: superseded (a newer one replaced it before a slow client read it), in_flight (a due frame replaced while it waited for the session's forecast in flight, or left waiting when the session ended), watch_lagged (messages a watcher of a session skipped, being too far behind).",
             'c',
         );
         describe(STREAM_ERRORS, None, "Error messages sent to streaming clients, by code.", 'c');
@@ -127,6 +135,7 @@ impl Metrics {
             ready: recorder.register_gauge(&key(READY), &METADATA),
             connections_open: recorder.register_gauge(&key(CONNECTIONS_OPEN), &METADATA),
             stream_sessions_open: recorder.register_gauge(&key(STREAM_SESSIONS_OPEN), &METADATA),
+            stream_watchers_open: recorder.register_gauge(&key(STREAM_WATCHERS_OPEN), &METADATA),
             stream_frames: recorder.register_counter(&key(STREAM_FRAMES), &METADATA),
             stream_forecasts: recorder.register_counter(&key(STREAM_FORECASTS), &METADATA),
             handle: recorder.handle(),
@@ -136,9 +145,10 @@ impl Metrics {
         m.ready.set(0.0);
         m.connections_open.set(0.0);
         m.stream_sessions_open.set(0.0);
+        m.stream_watchers_open.set(0.0);
         m.stream_frames.absolute(0);
         m.stream_forecasts.absolute(0);
-        for reason in ["superseded", "in_flight"] {
+        for reason in ["superseded", "in_flight", "watch_lagged"] {
             m.stream_dropped(reason, 0);
         }
         m.recorder.register_gauge(&key(QUEUE_CAPACITY), &METADATA).set(queue_capacity as f64);

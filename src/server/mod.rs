@@ -29,6 +29,7 @@ pub mod page;
 pub mod stream;
 pub mod stream_bench;
 pub mod v2;
+pub mod watch;
 
 use std::future::Future;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -314,6 +315,8 @@ fn route_table() -> Vec<RouteDef> {
         RouteDef { method: Method::GET, path: "/v1/models", open: false, handler: |f| on(f, models) },
         RouteDef { method: Method::GET, path: "/openapi.json", open: false, handler: |f| on(f, openapi_handler) },
         RouteDef { method: Method::GET, path: "/v1/stream", open: false, handler: |f| on(f, stream::stream) },
+        RouteDef { method: Method::GET, path: "/v1/stream/sessions", open: false, handler: |f| on(f, watch::sessions) },
+        RouteDef { method: Method::GET, path: "/v1/stream/watch/{session}", open: false, handler: |f| on(f, watch::watch) },
         // The live page (open: a browser cannot send the key to load it; its API calls can).
         RouteDef { method: Method::GET, path: "/", open: true, handler: |f| on(f, page::index) },
         RouteDef { method: Method::GET, path: "/v1/demo/windows", open: false, handler: |f| on(f, demo::list) },

@@ -150,7 +150,7 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
             "operationId": "stream",
             "summary": "A streaming session over WebSocket: a config, then one message per observed frame; forecasts come back as the history allows.",
             "description": format!(
-                "Upgrade with the WebSocket handshake (`Connection: Upgrade`, `Upgrade: websocket`, `Sec-WebSocket-Version: 13`,                  `Sec-WebSocket-Key`). The first message is the config, `{{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\",                  \"output_fps\", \"every\": N | \"on_request\": true}}` (all optional, checked as on POST /predict), answered                  `{{\"ready\": {{...}}}}`; then `{{\"t_ms\": 1234.5, \"frame\": [...]}}` per frame, and `{{\"type\": \"forecast_now\"}}` to ask                  for one. Once the history covers the model's last {} ms, due frames are answered `{{\"t_ms\": ..., \"forecast\":                  <ForecastResponse>}}`; a bad message gets `{{\"error\": {{\"code\", \"message\"}}}}` and the session goes on. A slow                  reader gets only the newest forecast. At most {} sessions; messages up to {} bytes (larger closes with 1009); at most {}                  messages a second; idle sessions close after {} s. See the README's Streaming section.",
+                "Upgrade with the WebSocket handshake (`Connection: Upgrade`, `Upgrade: websocket`, `Sec-WebSocket-Version: 13`, `Sec-WebSocket-Key`). The first message is the config, `{{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"every\": N | \"on_request\": true, \"name\"}}` (all optional, checked as on POST /predict), answered `{{\"ready\": {{\"session\", ...}}}}` (the id to watch the session by, GET /v1/stream/watch/{{session}}); then `{{\"t_ms\": 1234.5, \"frame\": [...]}}` per frame, and `{{\"type\": \"forecast_now\"}}` to ask for one. Once the history covers the model's last {} ms, due frames are answered `{{\"t_ms\": ..., \"forecast\": <ForecastResponse>}}`; a bad message gets `{{\"error\": {{\"code\", \"message\"}}}}` and the session goes on. A slow reader gets only the newest forecast. At most {} sessions; messages up to {} bytes (larger closes with 1009); at most {} messages a second; idle sessions close after {} s. See the README's Streaming section.",
                 (model.input_n - 1) as u32 * frame_ms,
                 opts.max_sessions,
                 opts.max_body_bytes,
@@ -448,6 +448,14 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
     paths.insert("/v1/models".into(), json!({ "get": models }));
     paths.insert("/openapi.json".into(), json!({ "get": openapi }));
     paths.insert("/v1/stream".into(), json!({ "get": stream }));
+    for (path, op) in crate::server::watch::openapi_operations(&error_response) {
+        let params = op["parameters"].as_array().cloned().unwrap_or_default();
+        let mut op = with_common(op, false);
+        if let Some(p) = op["parameters"].as_array_mut() {
+            p.extend(params);
+        }
+        paths.insert(path.into(), json!({ "get": op }));
+    }
     paths.insert("/v2".into(), json!({ "get": v2_server }));
     paths.insert("/v2/health/live".into(), json!({ "get": v2_live }));
     paths.insert("/v2/health/ready".into(), json!({ "get": v2_ready }));

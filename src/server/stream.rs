@@ -6,8 +6,9 @@
 //! - **Config** (the first message): the fields of `POST /predict`'s request but the frames,
 //!   `{"model", "layout", "coordinates", "fps", "horizon_ms", "output_fps"}`, all optional,
 //!   plus `"every": N` (a forecast every Nth frame, default 1) or `"on_request": true` (only
-//!   when asked). Checked by [`forecast::check_options`], the same code as `POST /predict`;
-//!   answered with `{"ready": {...}}`.
+//!   when asked), and `"name"` for [`watch`](super::watch)ers to find the session by.
+//!   Checked by [`forecast::check_options`], the same code as `POST /predict`; answered with
+//!   `{"ready": {...}}`, which holds the session's id.
 //! - **Frames**: `{"t_ms": 1234.5, "frame": [...]}`. Each is checked on its own by
 //!   [`forecast::check_frame`] and kept in a bounded history: the last 360 ms (`(input_n - 1)`
 //!   frames at 25 fps) and no more. Without `fps` in the config the frames' `t_ms` are their
@@ -25,9 +26,13 @@
 //! Policy:
 //! - **Slow consumers**: forecasts go to the client through a latest-value slot ([`Outbox`]),
 //!   never a queue: a forecast that a newer one replaces before the client has read it is
-//!   dropped and counted (`superseded`). A session has at most [`MAX_IN_FLIGHT`] forecasts
-//!   in the batcher; a due frame beyond that is dropped and counted (`in_flight`). Memory per
-//!   session is the history, one forecast and those in flight, whatever the client does.
+//!   dropped and counted (`superseded`). A session has one forecast in the batcher at a time;
+//!   a frame that falls due meanwhile waits, and a newer due frame replaces the waiting one
+//!   (dropped and counted, `in_flight`). When the forecast in flight is done, the waiting
+//!   frame's starts at once. So under overload a session's forecasts are always of its newest
+//!   history and never queue behind its own older ones, and one session cannot take more than
+//!   one row of a batch. Memory per session is the history, one forecast in flight, one
+//!   waiting and one unsent, whatever the client does.
 //! - **Limits**: a message over `--max-body-bytes` closes the session (close code 1009); more
 //!   than `--session-max-fps` messages a second (a one-second burst) get `rate_limited` and
 //!   are dropped; at most `--max-sessions` sessions (then the upgrade is refused with 503
@@ -56,30 +61,49 @@ use serde_json::json;
 use tokio::sync::{mpsc, watch, Notify, OwnedSemaphorePermit, Semaphore};
 use tokio::task::JoinSet;
 
+use super::watch::{Registry, WatchSender, Watched};
 use super::{await_batch, submit_batch, AppState};
 use crate::forecast::{self, Coordinates, ForecastRequest, ForecastResponse, Layout, RawFrame, RequestError, Timestamps};
 use crate::pose::resample;
 use crate::server::error::ApiError;
 use crate::server::metrics::Metrics;
 
-/// Forecasts one session may have in the batcher at once.
-pub const MAX_IN_FLIGHT: usize = 4;
 /// Error and control messages waiting for the writer; more are dropped (a client that floods
 /// bad messages and never reads does not grow the server's memory).
 const CONTROL_CAPACITY: usize = 16;
 /// After a session ends, how long its last forecasts and its close frame may take to go out.
-const FLUSH_LIMIT: Duration = Duration::from_secs(5);
+pub(super) const FLUSH_LIMIT: Duration = Duration::from_secs(5);
 
-/// The open sessions of a server: the cap, and the shutdown signal.
+/// The open sessions of a server: the cap (sessions and their watchers), the shutdown signal,
+/// and the configured sessions that can be watched.
 pub struct Sessions {
     permits: Arc<Semaphore>,
     max: usize,
     stop: watch::Sender<bool>,
+    pub(super) registry: Arc<Registry>,
 }
 
 impl Sessions {
     pub fn new(max: usize) -> Self {
-        Sessions { permits: Arc::new(Semaphore::new(max)), max, stop: watch::channel(false).0 }
+        Sessions { permits: Arc::new(Semaphore::new(max)), max, stop: watch::channel(false).0, registry: Arc::default() }
+    }
+
+    /// A session slot, if one is free.
+    pub(super) fn permit(&self) -> Option<OwnedSemaphorePermit> {
+        self.permits.clone().try_acquire_owned().ok()
+    }
+
+    pub(super) fn max(&self) -> usize {
+        self.max
+    }
+
+    pub(super) fn stopping(&self) -> bool {
+        *self.stop.borrow()
+    }
+
+    /// Changes to true when the server starts to shut down.
+    pub(super) fn stop_signal(&self) -> watch::Receiver<bool> {
+        self.stop.subscribe()
     }
 
     /// Ask every session to finish: stop reading, send the forecasts in flight, close.
@@ -110,6 +134,9 @@ pub struct StreamConfig {
     pub every: Option<u64>,
     /// Forecast only on `{"type": "forecast_now"}`.
     pub on_request: Option<bool>,
+    /// A name to list and watch the session by (`GET /v1/stream/watch/{name}`), unique
+    /// among open sessions.
+    pub name: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -267,6 +294,10 @@ async fn run(st: Arc<AppState>, socket: WebSocket, permit: OwnedSemaphorePermit)
     let mut writer = tokio::spawn(write_loop(sink, outbox.clone(), control_rx, metrics.clone()));
     let mut session = Session::new(st, outbox, control.clone());
     let (reason, close) = session.read_loop(stream).await;
+    // A frame still waiting for the forecast in flight is not started once the session ends.
+    if session.waiting.take().is_some() {
+        metrics.stream_dropped("in_flight", 1);
+    }
     // The forecasts in flight go out before the close frame.
     let drain = async { while session.in_flight.join_next().await.is_some() {} };
     if tokio::time::timeout(FLUSH_LIMIT, drain).await.is_err() {
@@ -352,7 +383,12 @@ struct Session {
     /// Forecasts started (their sequence numbers).
     started: u64,
     rate: RateLimit,
+    /// The forecast in the batcher (at most one).
     in_flight: JoinSet<()>,
+    /// The newest due frame's request, waiting for the one in flight.
+    waiting: Option<(f64, ForecastRequest)>,
+    /// Its entry for watchers, once configured.
+    watched: Option<Watched>,
     /// The model's input span, ms: the history must reach back this far.
     span_ms: f64,
 }
@@ -379,6 +415,8 @@ impl Session {
             started: 0,
             rate,
             in_flight: JoinSet::new(),
+            waiting: None,
+            watched: None,
             span_ms,
         }
     }
@@ -404,7 +442,11 @@ impl Session {
                         Some(Err(e)) => return self.socket_error(e),
                     }
                 }
-                Some(_) = self.in_flight.join_next(), if !self.in_flight.is_empty() => {}
+                Some(_) = self.in_flight.join_next(), if !self.in_flight.is_empty() => {
+                    if let Some((t_ms, request)) = self.waiting.take() {
+                        self.start(t_ms, request);
+                    }
+                }
                 _ = tokio::time::sleep_until(deadline) => {
                     let reason = format!("no message for {} s (--session-idle-s)", idle.as_secs_f64());
                     return ("idle_timeout", Some(CloseFrame { code: close_code::NORMAL, reason: reason.into() }));
@@ -464,7 +506,7 @@ impl Session {
                 Ok(ControlMessage::ForecastNow) => {
                     let t = self.history.back().map(|(t, _)| *t);
                     match t {
-                        Some(t) => self.forecast(t, true),
+                        Some(t) => self.forecast(t),
                         None => self.send_error(
                             StreamError::Request(RequestError::TooFewFrames { sequence: 0, found: 0, needed: self.st.model.input_n }),
                             None,
@@ -487,7 +529,7 @@ impl Session {
     fn configure(&mut self, text: &str) -> Result<serde_json::Value, StreamError> {
         let c: StreamConfig = serde_json::from_str(text).map_err(|e| {
             StreamError::InvalidConfig(format!(
-                "{e}; the first message is the config: {{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"every\" | \"on_request\"}}, all optional"
+                "{e}; the first message is the config: {{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"every\" | \"on_request\", \"name\"}}, all optional"
             ))
         })?;
         let schedule = match (c.every, c.on_request) {
@@ -501,7 +543,12 @@ impl Session {
         if let Some(l) = c.layout {
             forecast::check_layout(l, model)?;
         }
+        // The config as sent (it parsed as a config, so as JSON), for the watchers.
+        let as_sent = serde_json::from_str(text).unwrap_or(serde_json::Value::Null);
+        let watched = self.st.sessions.registry.register(c.name.clone(), as_sent).map_err(|e| StreamError::InvalidConfig(e.to_string()))?;
         let ready = json!({ "ready": {
+            "session": watched.id().to_string(),
+            "name": watched.name(),
             "model": model.name,
             "input_n": model.input_n,
             "history_ms": self.span_ms,
@@ -513,6 +560,7 @@ impl Session {
         }});
         self.layout = c.layout;
         self.config = Some(Config { request: c, schedule });
+        self.watched = Some(watched);
         Ok(ready)
     }
 
@@ -560,13 +608,16 @@ impl Session {
             }
         }
         self.layout = Some(layout);
+        if let Some(w) = &self.watched {
+            w.frame(layout.name(), || json!({ "t_ms": t, "frame": &f.frame }).to_string());
+        }
         self.history.push_back((t, f.frame));
         self.trim(fps);
         self.frames += 1;
         self.st.metrics.stream_frames.increment(1);
         if let Schedule::Every(n) = schedule {
             if self.frames.is_multiple_of(n) && self.enough(fps) {
-                self.forecast(t, false);
+                self.forecast(t);
             }
         }
     }
@@ -603,19 +654,21 @@ impl Session {
         }
     }
 
-    /// Forecast from the history as it is now; `t_ms` labels the answer. `asked`: on a
-    /// `forecast_now`, whose refusals are answered, where a due frame's are only counted.
-    fn forecast(&mut self, t_ms: f64, asked: bool) {
+    /// Forecast from the history as it is now; `t_ms` labels the answer. With a forecast in
+    /// flight, the request waits for it, replacing (and counting) one that was waiting.
+    fn forecast(&mut self, t_ms: f64) {
         let Some(config) = &self.config else { return };
-        if self.in_flight.len() >= MAX_IN_FLIGHT {
-            self.st.metrics.stream_dropped("in_flight", 1);
-            if asked {
-                self.send_error(StreamError::Api(ApiError::queue_full(MAX_IN_FLIGHT)), Some(t_ms));
-            }
-            return;
-        }
         let (times, frames): (Vec<f64>, Vec<RawFrame>) = self.history.iter().cloned().unzip();
         let request = self.request(&config.request, frames, times);
+        if self.in_flight.is_empty() {
+            self.start(t_ms, request);
+        } else if self.waiting.replace((t_ms, request)).is_some() {
+            self.st.metrics.stream_dropped("in_flight", 1);
+        }
+    }
+
+    /// Put `request` into the shared batcher; its answer goes to the outbox.
+    fn start(&mut self, t_ms: f64, request: ForecastRequest) {
         let incoming = self.st.batcher.incoming();
         let prepared = match forecast::prepare(request, &self.st.model, 1) {
             Ok(p) => p,
@@ -630,6 +683,7 @@ impl Session {
         self.started += 1;
         let seq = self.started;
         let (st, outbox, control) = (self.st.clone(), self.outbox.clone(), self.control.clone());
+        let watchers: Option<WatchSender> = self.watched.as_ref().map(Watched::sender);
         self.in_flight.spawn(async move {
             let answer = async {
                 let out = await_batch(reply).await?;
@@ -638,7 +692,12 @@ impl Session {
                     .map_err(|e| StreamError::Api(ApiError::Internal(format!("serialising the forecast: {e}"))))
             };
             match answer.await {
-                Ok(text) => outbox.put(seq, text, &st.metrics),
+                Ok(text) => {
+                    if let Some(w) = &watchers {
+                        w.send(&text);
+                    }
+                    outbox.put(seq, text, &st.metrics)
+                }
                 Err(e) => {
                     st.metrics.stream_error(e.code());
                     let body = json!({ "error": { "code": e.code(), "message": e.to_string(), "t_ms": t_ms } });

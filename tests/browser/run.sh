@@ -6,6 +6,11 @@
 # the test then reads the page's DOM, where the page counts what it
 # did (data-forecasts, data-forecast-frames-drawn, data-errors on <body>), checks the server's
 # log for the page's own API calls, and keeps a screenshot: target/browser/live-page.png.
+# Then tests/browser/drive.py drives the page over the DevTools protocol as a person would: it
+# picks and drops files (POST /predict requests, 25 and 30 fps, one window and a longer
+# recording played live, and a pose-estimator file whose refusal the page must name once),
+# through both transports, and watches a session that examples/stream_client.py streams as a
+# robot would; each leaves a screenshot in target/browser/.
 # Installs chromium with apt when it is missing; only when apt cannot reach the package does
 # the script print a plain SKIPPED line and exit 0. Any other failure fails it.
 #   tests/browser/run.sh [VIRTUAL_MS]   (default 6000: virtual time the page gets to play)
@@ -44,6 +49,26 @@ if [ ! -d "$data/S5" ]; then
   echo "tests/browser: SKIPPED the demo replay needs $data (Human3.6M S5)"
   exit 0
 fi
+
+# drive.py's `websockets`, in the venv tests/interop/stream_client.sh uses; false (after a
+# SKIPPED line) only when PyPI cannot be reached.
+venv="${POSECAST_STREAM_VENV:-target/stream-venv}"
+websockets_version="15.0.1"
+ensure_websockets_venv() {
+  "$venv/bin/python" -c "import websockets, sys; sys.exit(websockets.__version__ != '$websockets_version')" >/dev/null 2>&1 && return 0
+  python3 -m venv "$venv" >/dev/null 2>&1 || {
+    $sudo_cmd apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq python3-venv >/dev/null
+    python3 -m venv "$venv"
+  }
+  if ! "$venv/bin/pip" install -q --disable-pip-version-check "websockets==$websockets_version" >"$out/pip.log" 2>&1; then
+    if grep -qiE "connection|resolve|network|timed out|No matching distribution" "$out/pip.log"; then
+      echo "tests/browser: SKIPPED the driven scenarios (files picked and dropped, a session watched): PyPI cannot be reached to install websockets ($(tail -n1 "$out/pip.log"))"
+      return 1
+    fi
+    cat "$out/pip.log" >&2
+    exit 1
+  fi
+}
 
 # --- a real server -------------------------------------------------------------------------------
 cargo build -q --bin posecast
@@ -104,6 +129,41 @@ grep -q '"path":"/v1/stream"' "$log" || fail "the server saw no GET /v1/stream u
   || fail "the stream replay forecast through POST /predict instead of /v1/stream"
 rm -rf "$profile"
 [ -s "$out/live-page.png" ] || fail "no screenshot at $out/live-page.png"
+
+# --- driven as a person would, over the DevTools protocol (tests/browser/drive.py) ---------------
+# Files picked and dropped (the page's file source), and a robot's session watched (its stream
+# source). drive.py needs the `websockets` package: only where PyPI cannot be reached to
+# install it are these SKIPPED.
+if ensure_websockets_venv; then
+  py="$venv/bin/python"
+  drive() { timeout 180 "$py" tests/browser/drive.py --chromium "$browser" --url "http://$addr/" --out "$out" "$@" \
+    | tee -a "$out/driven.jsonl" | sed 's/^/tests\/browser: driven: /'; }
+  : >"$out/driven.jsonl"
+  target/debug/posecast data request --data "$data" --action walking --window 0 --out "$out/walking-0.json"
+  # Observed and truth together: 35 frames, more than one window, so the page plays them live.
+  target/debug/posecast data request --data "$data" --action walking --window 0 --part truth --out "$out/walking-0-truth.json"
+  "$py" -c 'import json, sys; a, b = (json.load(open(f)) for f in sys.argv[1:3]); a["frames"] += b["frames"]; json.dump(a, open(sys.argv[3], "w"))' \
+    "$out/walking-0.json" "$out/walking-0-truth.json" "$out/walking-0-live.json"
+  fixture="$shared/fixtures/pose-estimators/mhformer_sample_video_3d.json"
+  drive --name file-request file "$out/walking-0.json" || fail "a picked request file was not forecast and drawn"
+  drive --name drop-request-stream --transport stream drop "$out/walking-0.json" || fail "a dropped request file was not forecast through /v1/stream"
+  drive --name drop-30fps drop examples/requests/world-30fps.json || fail "a dropped 30 fps world-frame request was not forecast"
+  drive --name file-live file "$out/walking-0-live.json" || fail "a 35-frame file was not played and forecast live"
+  drive --name file-live-stream --transport stream file "$out/walking-0-live.json" || fail "a 35-frame file was not forecast live through /v1/stream"
+  # H36M-17 frames need the H36M-17 model: the page must play them and say so once.
+  drive --name drop-estimator --transport stream --expect refusal:layout_needs_model --timeout-s 30 drop "$fixture" \
+    || fail "the pose-estimator file was not played with its refusal named once"
+  # A robot (examples/stream_client.py, 6 s of frames at 25 fps in real time) streams as
+  # robot-1; the page, opened first, waits for the session to be listed and watches it.
+  drive --name watch --timeout-s 60 watch robot-1 >"$out/watch.out" 2>&1 &
+  watcher=$!
+  sleep 2
+  "$py" examples/stream_client.py --url "ws://$addr/v1/stream" --fixture "$fixture" --frames 150 --name robot-1 \
+    >"$out/robot.out" 2>&1 || fail "the robot's stream failed: $(tail -n 2 "$out/robot.out")"
+  wait "$watcher" || fail "the watched session's frames and forecasts were not drawn: $(cat "$out/watch.out")"
+  cat "$out/watch.out"
+  grep -q '"path":"/v1/stream/watch/robot-1"' "$log" || fail "the server saw no GET /v1/stream/watch/robot-1"
+fi
 echo "tests/browser: screenshot $out/live-page.png ($(stat -c %s "$out/live-page.png" 2>/dev/null || echo 0) bytes), DOMs $out/dom-*.html"
 echo "tests/browser: done in $((SECONDS - started)) s, status $status"
 exit "$status"
