@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use serde_json::{json, Value};
 
 use super::error::ApiError;
-use super::AppState;
+use super::state::AppState;
 use crate::data::h36m::ACTIONS;
 use crate::render::{test_windows, RenderError, TestWindow};
 

@@ -10,6 +10,7 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde_json::json;
 
+use super::batcher::ForwardError;
 use crate::forecast::RequestError;
 
 #[derive(Debug, thiserror::Error)]
@@ -172,6 +173,31 @@ impl ApiError {
         } else {
             ApiError::BodyRead(rejection.body_text())
         }
+    }
+}
+
+/// A forward that failed: the device's failures keep their codes, the rest are internal.
+impl From<ForwardError> for ApiError {
+    fn from(e: ForwardError) -> Self {
+        match e {
+            ForwardError::Device(m) => ApiError::Device(m),
+            ForwardError::OutOfMemory(m) => ApiError::OutOfMemory(m),
+            e => ApiError::Internal(e.to_string()),
+        }
+    }
+}
+
+/// A reply the batcher dropped unanswered: it has stopped.
+impl From<tokio::sync::oneshot::error::RecvError> for ApiError {
+    fn from(_: tokio::sync::oneshot::error::RecvError) -> Self {
+        ApiError::ShuttingDown
+    }
+}
+
+/// Work offloaded to the blocking pool that panicked or was cancelled.
+impl From<tokio::task::JoinError> for ApiError {
+    fn from(e: tokio::task::JoinError) -> Self {
+        ApiError::Internal(format!("worker task: {e}"))
     }
 }
 

@@ -56,7 +56,7 @@ use serde_json::json;
 use tokio::sync::{mpsc, watch, Notify, OwnedSemaphorePermit, Semaphore};
 use tokio::task::JoinSet;
 
-use super::{await_batch, submit_batch, AppState};
+use super::state::{await_batch, submit_batch, AppState};
 use crate::forecast::{self, Coordinates, ForecastRequest, ForecastResponse, Layout, RawFrame, RequestError, Timestamps};
 use crate::pose::resample;
 use crate::server::error::ApiError;

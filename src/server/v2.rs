@@ -18,18 +18,20 @@
 
 use std::sync::Arc;
 
-use axum::body::Bytes;
-use axum::extract::{FromRequest, Path, Request, State};
-use axum::http::{header, HeaderValue};
+use axum::extract::{FromRequest, FromRequestParts, Path, Request, State};
+use axum::http::header;
+use axum::http::request::Parts;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Deserialize;
 use serde_json::{json, Map, Value};
 
+use super::batcher::IncomingGuard;
+use super::body::{json_content_type, offload, read_body, to_json, JsonBytes, OFFLOAD_BODY_BYTES, OFFLOAD_SEQUENCES};
 use super::error::{ApiError, V2Error};
-use super::{offload, run_batch, AppState, OFFLOAD_BODY_BYTES, OFFLOAD_SEQUENCES};
+use super::state::{run_batch, AppState};
 use crate::data::skeleton::{CMU, H36M};
-use crate::forecast::{self, ForecastRequest, RequestError};
+use crate::forecast::{self, ForecastRequest, Prepared, RequestError};
 
 /// The name of the one input tensor and of the one output tensor.
 pub const INPUT: &str = "poses";
@@ -82,21 +84,29 @@ pub(super) async fn ready(State(st): State<Arc<AppState>>) -> Result<Json<Value>
     }
 }
 
-/// The served model's name, or a 404 naming both.
-fn check_model(st: &AppState, name: &str) -> Result<(), ApiError> {
-    if name == st.model.name {
-        Ok(())
-    } else {
-        Err(ApiError::ModelNotFound { found: name.to_string(), served: st.model.name.clone() })
+/// The `{model_name}` of a `/v2/models/...` path, which must be the served model's name
+/// (else 404 `model_not_found` naming both).
+pub(super) struct ServedModel(String);
+
+impl FromRequestParts<Arc<AppState>> for ServedModel {
+    /// A path that does not decode keeps axum's answer; a wrong name is a [`V2Error`].
+    type Rejection = Response;
+
+    async fn from_request_parts(parts: &mut Parts, st: &Arc<AppState>) -> Result<Self, Response> {
+        let Path(name) = Path::<String>::from_request_parts(parts, st).await.map_err(IntoResponse::into_response)?;
+        if name == st.model.name {
+            Ok(ServedModel(name))
+        } else {
+            Err(V2Error(ApiError::ModelNotFound { found: name, served: st.model.name.clone() }).into_response())
+        }
     }
 }
 
-pub(super) async fn model_metadata(State(st): State<Arc<AppState>>, Path(name): Path<String>) -> Result<Json<Value>, V2Error> {
-    check_model(&st, &name)?;
+pub(super) async fn model_metadata(State(st): State<Arc<AppState>>, _: ServedModel) -> Json<Value> {
     let m = &st.model;
     let (model_dim, full_dim) = (m.skeleton.model_dim(), m.skeleton.full_dim());
     // -1: any size. Frames may also hold full_dim values; the metadata names the model's own.
-    Ok(Json(json!({
+    Json(json!({
         "name": m.name,
         "versions": [MODEL_VERSION],
         "platform": "posecast",
@@ -108,11 +118,10 @@ pub(super) async fn model_metadata(State(st): State<Arc<AppState>>, Path(name): 
             "horizon_ms": m.horizon_ms(),
             "values_per_frame": [model_dim, full_dim]
         }
-    })))
+    }))
 }
 
-pub(super) async fn model_ready(State(st): State<Arc<AppState>>, Path(name): Path<String>) -> Result<Json<Value>, V2Error> {
-    check_model(&st, &name)?;
+pub(super) async fn model_ready(State(st): State<Arc<AppState>>, ServedModel(name): ServedModel) -> Result<Json<Value>, V2Error> {
     if st.batcher.is_ready() {
         Ok(Json(json!({ "name": name, "ready": true })))
     } else {
@@ -192,50 +201,65 @@ fn to_forecast_request(req: InferRequest) -> Result<ForecastRequest, ApiError> {
     Ok(ForecastRequest { sequences: Some(sequences), horizon_ms: horizon_ms.map(f64::from), ..Default::default() })
 }
 
-pub(super) async fn infer(State(st): State<Arc<AppState>>, Path(name): Path<String>, req: Request) -> Result<Response, V2Error> {
-    // Counted from here until submitted, so the batcher knows this request is coming.
-    let incoming = st.batcher.incoming();
-    check_model(&st, &name)?;
-    let headers = req.headers();
-    if headers.contains_key("inference-header-content-length") {
-        return Err(ApiError::UnsupportedMediaType(
-            "binary tensor data (Inference-Header-Content-Length); send JSON tensors (tritonclient: binary_data=False)".into(),
-        )
-        .into());
-    }
-    // Triton's clients send no Content-Type; one that is sent must be JSON.
-    if let Some(ct) = headers.get(header::CONTENT_TYPE) {
-        let ct = String::from_utf8_lossy(ct.as_bytes()).into_owned();
-        if !ct.split(';').next().unwrap_or("").trim().eq_ignore_ascii_case("application/json") {
-            return Err(ApiError::UnsupportedMediaType(ct).into());
+/// An `infer` body, checked and parsed, in this order: no binary tensors (415), a content
+/// type, when sent, of JSON (415; Triton's clients send none), the model ready (503), the
+/// body within `--max-body-bytes` (413), then the protocol's request (400, 422) and its
+/// tensor as a posecast request, validated as `POST /predict`'s.
+pub(super) struct InferBody {
+    /// The request's `id`, echoed in the response.
+    id: Option<String>,
+    prepared: Prepared,
+    /// Counts the request as on its way to the batcher until dropped, once submitted.
+    incoming: IncomingGuard,
+}
+
+impl FromRequest<Arc<AppState>> for InferBody {
+    type Rejection = V2Error;
+
+    async fn from_request(req: Request, st: &Arc<AppState>) -> Result<Self, V2Error> {
+        // Counted from here until submitted, so the batcher knows this request is coming.
+        let incoming = st.batcher.incoming();
+        let headers = req.headers();
+        if headers.contains_key("inference-header-content-length") {
+            return Err(ApiError::UnsupportedMediaType(
+                "binary tensor data (Inference-Header-Content-Length); send JSON tensors (tritonclient: binary_data=False)".into(),
+            )
+            .into());
         }
+        if let Some(ct) = headers.get(header::CONTENT_TYPE) {
+            json_content_type(ct)?;
+        }
+        if !st.batcher.is_ready() {
+            return Err(ApiError::NotReady.into());
+        }
+        let body = read_body(req, st.opts.max_body_bytes).await?;
+        let s = st.clone();
+        let (id, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
+            let req: InferRequest = serde_json::from_slice(&body).map_err(|e| match e.classify() {
+                serde_json::error::Category::Data => RequestError::InvalidRequest(e.to_string()),
+                _ => RequestError::MalformedJson(e.to_string()),
+            })?;
+            let id = req.id.clone();
+            let prepared = forecast::prepare(to_forecast_request(req)?, &s.model, s.opts.max_sequences)?;
+            Ok((id, prepared))
+        })
+        .await??;
+        Ok(InferBody { id, prepared, incoming })
     }
-    if !st.batcher.is_ready() {
-        return Err(ApiError::NotReady.into());
-    }
-    let limit = st.opts.max_body_bytes;
-    let body = Bytes::from_request(req, &()).await.map_err(|r| ApiError::from_body_rejection(r, limit))?;
-    let s = st.clone();
-    let (id, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
-        let req: InferRequest = serde_json::from_slice(&body).map_err(|e| match e.classify() {
-            serde_json::error::Category::Data => RequestError::InvalidRequest(e.to_string()),
-            _ => RequestError::MalformedJson(e.to_string()),
-        })?;
-        let id = req.id.clone();
-        let prepared = forecast::prepare(to_forecast_request(req)?, &s.model, s.opts.max_sequences)?;
-        Ok((id, prepared))
-    })
-    .await??;
+}
+
+/// `POST /v2/models/{model_name}/infer`: the `forecast` tensor for the `poses` tensor.
+pub(super) async fn infer(State(st): State<Arc<AppState>>, _: ServedModel, body: InferBody) -> Result<JsonBytes, V2Error> {
+    let InferBody { id, prepared, incoming } = body;
     let sequences = prepared.sequences.len();
     let input = prepared.batch_input();
     // Released before submitting, so the batcher never waits for the job it just received.
     drop(incoming);
     let out = run_batch(&st, input, sequences).await?;
-    let s = st.clone();
-    let json = offload(sequences > OFFLOAD_SEQUENCES, move || -> Result<Vec<u8>, ApiError> {
-        let m = &s.model;
+    let json = offload(sequences > OFFLOAD_SEQUENCES, move || -> Result<JsonBytes, ApiError> {
+        let m = &st.model;
         let outputs: Vec<&[f32]> = out.chunks(m.nodes * m.seq_len()).collect();
-        let response = prepared.response(m, &outputs).map_err(ApiError::Request)?;
+        let response = prepared.response(m, &outputs)?;
         let seqs = response.sequences.unwrap_or_default();
         let width = prepared.sequences.first().map_or(m.nodes, |x| x.layout.width());
         let data: Vec<f32> = seqs.iter().flatten().flatten().copied().collect();
@@ -252,8 +276,56 @@ pub(super) async fn infer(State(st): State<Arc<AppState>>, Path(name): Path<Stri
         if let Some(id) = id {
             body["id"] = Value::String(id);
         }
-        serde_json::to_vec(&body).map_err(|e| ApiError::Internal(format!("serialising the response: {e}")))
+        to_json(&body)
     })
     .await??;
-    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], json).into_response())
+    Ok(json)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::state::test_server;
+    use crate::server::Server;
+
+    fn infer_request(headers: &[(&str, &str)], body: String) -> Request {
+        let mut req = Request::builder().method("POST").uri("/v2/models/x/infer");
+        for (k, v) in headers {
+            req = req.header(*k, *v);
+        }
+        req.body(axum::body::Body::from(body)).unwrap()
+    }
+
+    /// The extractor's answer: the number of sequences and the id, or the error's (status, code).
+    async fn extract(s: &Server, headers: &[(&str, &str)], body: String) -> Result<(usize, Option<String>), (u16, &'static str)> {
+        match InferBody::from_request(infer_request(headers, body), &s.state).await {
+            Ok(b) => Ok((b.prepared.sequences.len(), b.id)),
+            Err(V2Error(e)) => Err((e.status().as_u16(), e.code())),
+        }
+    }
+
+    fn poses(batch: usize) -> String {
+        let data = vec![0.5f32; batch * 10 * 66];
+        json!({ "id": "r1", "inputs": [{ "name": INPUT, "shape": [batch, 10, 66], "datatype": DATATYPE, "data": data }] }).to_string()
+    }
+
+    #[tokio::test]
+    async fn binary_tensors_and_other_content_types_are_refused_before_readiness() {
+        let s = test_server();
+        let binary = [("inference-header-content-length", "10")];
+        assert_eq!(extract(&s, &binary, poses(1)).await, Err((415, "unsupported_media_type")));
+        assert_eq!(extract(&s, &[("content-type", "text/plain")], poses(1)).await, Err((415, "unsupported_media_type")));
+        assert_eq!(extract(&s, &[], poses(1)).await, Err((503, "not_ready")));
+    }
+
+    #[tokio::test]
+    async fn a_ready_server_takes_json_tensors_with_or_without_a_content_type() {
+        let s = test_server();
+        s.warm_up().await.unwrap();
+        assert_eq!(extract(&s, &[], poses(2)).await, Ok((2, Some("r1".into()))));
+        assert_eq!(extract(&s, &[("content-type", "application/json")], poses(1)).await, Ok((1, Some("r1".into()))));
+        assert_eq!(extract(&s, &[], "{".into()).await, Err((400, "malformed_json")));
+        assert_eq!(extract(&s, &[], json!({ "inputs": 3 }).to_string()).await, Err((422, "invalid_request")));
+        assert_eq!(extract(&s, &[], poses(0)).await, Err((422, "no_sequences")));
+    }
 }

@@ -1,0 +1,99 @@
+//! The handlers of the posecast API's own routes (the router in [`super::router`] names
+//! them): thin, each a few lines over [`AppState`], with its failures as [`ApiError`]s.
+//! `POST /predict` takes its body already checked and parsed ([`ForecastBody`]) and runs it
+//! through the batcher ([`run_batch`]), answering [`crate::forecast::Prepared::response`].
+
+use std::sync::Arc;
+
+use axum::extract::State;
+use axum::http::{header, HeaderValue};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde_json::{json, Value};
+
+use super::body::{offload, to_json, ForecastBody, JsonBytes, OFFLOAD_SEQUENCES};
+use super::error::ApiError;
+use super::openapi;
+use super::state::{run_batch, AppState};
+use crate::data::skeleton::Skeleton;
+
+/// `POST /predict`: a forecast for every sequence of the body.
+pub(super) async fn predict(State(st): State<Arc<AppState>>, body: ForecastBody) -> Result<JsonBytes, ApiError> {
+    let ForecastBody { prepared, incoming } = body;
+    let sequences = prepared.sequences.len();
+    tracing::debug!(sequences, queued = st.batcher.queue_depth(), "submitting");
+    let input = prepared.batch_input();
+    // No longer "on its way" once submitted: released first, so the batcher never waits for
+    // the very job it has just received.
+    drop(incoming);
+    let out = run_batch(&st, input, sequences).await?;
+    offload(sequences > OFFLOAD_SEQUENCES, move || {
+        let m = &st.model;
+        let outputs: Vec<&[f32]> = out.chunks(m.nodes * m.seq_len()).collect();
+        to_json(&prepared.response(m, &outputs)?)
+    })
+    .await?
+}
+
+/// `GET /healthz`: the process answers.
+pub(super) async fn healthz() -> Json<Value> {
+    Json(json!({ "status": "ok" }))
+}
+
+/// `GET /readyz`: 200 once the warm-up forecast succeeded, 503 before and after a device failure.
+pub(super) async fn readyz(State(st): State<Arc<AppState>>) -> Result<Json<Value>, ApiError> {
+    if st.batcher.is_ready() {
+        Ok(Json(json!({ "status": "ready" })))
+    } else {
+        Err(ApiError::NotReady)
+    }
+}
+
+/// `GET /metrics`: the Prometheus text format.
+pub(super) async fn metrics(State(st): State<Arc<AppState>>) -> Response {
+    let content_type = HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8");
+    ([(header::CONTENT_TYPE, content_type)], st.metrics.render()).into_response()
+}
+
+/// `GET /v1/models`: the one model served, what it takes and where it runs.
+pub(super) async fn models(State(st): State<Arc<AppState>>) -> Json<Value> {
+    let m = &st.model;
+    let (backend, adapter) = st.batcher.backend();
+    Json(json!({
+        "models": [{
+            "name": m.name,
+            "input_n": m.input_n,
+            "output_n": m.output_n,
+            "fps": m.fps,
+            "horizon_ms": m.horizon_ms(),
+            "frame_layouts": frame_layouts(m.skeleton),
+            "skeleton": m.skeleton.name,
+            "dataset": m.skeleton.dataset,
+            "tim": {
+                "layout": m.tim_layout().map(|l| l.name()),
+                "raw_frames": m.raw_frames,
+                "banks": m.banks
+            },
+            "backend": backend,
+            "adapter": adapter,
+            "requested_adapter": st.opts.requested_adapter,
+            "max_sequences": st.opts.max_sequences,
+            "max_batch": st.opts.max_batch
+        }]
+    }))
+}
+
+/// The frame layouts a model takes: its predicted joints and the full skeleton. Human3.6M's
+/// keep their first names (`joints22`, `joints32`); each names the request `layout` value too.
+fn frame_layouts(s: &Skeleton) -> Value {
+    let (model, full) = if s.name == "h36m" { ("joints22", "joints32") } else { (s.model_layout, s.full_layout) };
+    json!([
+        { "name": model, "layout": s.model_layout, "values_per_frame": s.model_dim(), "joints": s.predicted.len() },
+        { "name": full, "layout": s.full_layout, "values_per_frame": s.full_dim(), "joints": s.joints() }
+    ])
+}
+
+/// `GET /openapi.json`: this server's OpenAPI document.
+pub(super) async fn openapi(State(st): State<Arc<AppState>>) -> Json<Value> {
+    Json(openapi::document(&st.model, &st.opts))
+}
