@@ -5,46 +5,26 @@ mod common;
 
 use std::sync::{Arc, OnceLock};
 
+use common::TestServer;
 use posecast::config::ModelConfig;
-use posecast::server::client::{Connection, HttpResponse, HttpUrl};
+use posecast::server::client::{Connection, HttpResponse};
 use posecast::server::demo::DemoSet;
-use posecast::server::{Server, ServerOptions};
+use posecast::server::ServerOptions;
 use posecast::{CpuBackend, ModelWeights};
 use serde_json::{json, Value};
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
 
 fn weights() -> &'static ModelWeights {
     static W: OnceLock<ModelWeights> = OnceLock::new();
     W.get_or_init(|| ModelWeights::random(&ModelConfig::paper(10, 25), 3))
 }
 
-struct Running {
-    url: HttpUrl,
-    stop: oneshot::Sender<()>,
-    task: tokio::task::JoinHandle<std::io::Result<()>>,
+async fn start(opts: ServerOptions) -> TestServer {
+    TestServer::start(Box::new(CpuBackend::new(weights())), None, opts, true).await
 }
 
-async fn start(opts: ServerOptions) -> Running {
-    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let server = Server::new(Box::new(CpuBackend::new(weights())), None, opts).unwrap();
-    server.warm_up().await.unwrap();
-    let (stop, rx) = oneshot::channel::<()>();
-    let task = tokio::spawn(server.serve(listener, async move {
-        let _ = rx.await;
-    }));
-    Running { url: HttpUrl::parse(&format!("http://{addr}/")).unwrap(), stop, task }
-}
-
-impl Running {
+impl TestServer {
     async fn get(&self, path: &str, headers: &[(&str, &str)]) -> HttpResponse {
-        Connection::open(&self.url).await.unwrap().get(path, headers).await.unwrap()
-    }
-
-    async fn stop(self) {
-        let _ = self.stop.send(());
-        self.task.await.unwrap().unwrap();
+        self.conn().await.get(path, headers).await.unwrap()
     }
 }
 

@@ -10,15 +10,14 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
+use common::TestServer;
 use posecast::backend::{Backend, BackendError};
 use posecast::config::ModelConfig;
 use posecast::server::batcher::Fallback;
 use posecast::server::client::{Connection, HttpResponse, HttpUrl};
-use posecast::server::{Server, ServerOptions};
+use posecast::server::ServerOptions;
 use posecast::{forecast, CpuBackend, ModelWeights};
 use serde_json::{json, Value};
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
 
 // ---------------------------------------------------------------------------------------
 // Harness
@@ -55,36 +54,15 @@ impl std::io::Write for LogWriter {
     }
 }
 
-struct TestServer {
-    url: HttpUrl,
-    server: Server,
-    stop: Option<oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<std::io::Result<()>>,
-}
-
+/// The in-process servers of this file log JSON into [`logs`].
 impl TestServer {
-    async fn start(backend: Box<dyn Backend>, fallback: Option<Fallback>, opts: ServerOptions, warm: bool) -> Self {
+    async fn logged(backend: Box<dyn Backend>, fallback: Option<Fallback>, opts: ServerOptions, warm: bool) -> Self {
         logs();
-        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let server = Server::new(backend, fallback, opts).unwrap();
-        if warm {
-            server.warm_up().await.unwrap();
-        }
-        let (stop, rx) = oneshot::channel::<()>();
-        let task = tokio::spawn(server.clone().serve(listener, async move {
-            let _ = rx.await;
-        }));
-        let url = HttpUrl::parse(&format!("http://{addr}/")).unwrap();
-        TestServer { url, server, stop: Some(stop), task }
+        Self::start(backend, fallback, opts, warm).await
     }
 
     async fn cpu(opts: ServerOptions) -> Self {
-        Self::start(cpu(), None, opts, true).await
-    }
-
-    async fn conn(&self) -> Connection {
-        Connection::open(&self.url).await.unwrap()
+        Self::logged(cpu(), None, opts, true).await
     }
 
     async fn post(&self, body: impl Into<String>) -> HttpResponse {
@@ -93,19 +71,6 @@ impl TestServer {
 
     async fn get(&self, path: &str) -> HttpResponse {
         self.conn().await.get(path, &[]).await.unwrap()
-    }
-
-    async fn metrics(&self) -> String {
-        let r = self.get("/metrics").await;
-        assert_eq!(r.status, 200);
-        r.text()
-    }
-
-    async fn stop(mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        tokio::time::timeout(Duration::from_secs(30), self.task).await.expect("serve returns").unwrap().unwrap();
     }
 }
 
@@ -278,7 +243,7 @@ async fn predict_answers_exactly_what_the_cli_prints() {
     let wpath = dir.path().join("w.safetensors");
     weights().save(&wpath, 0).unwrap();
     let backend = CpuBackend::new(&ModelWeights::load(&wpath).unwrap());
-    let s = TestServer::start(Box::new(backend), None, ServerOptions { max_sequences: 32, ..opts() }, true).await;
+    let s = TestServer::logged(Box::new(backend), None, ServerOptions { max_sequences: 32, ..opts() }, true).await;
     let requests = [
         single(11),
         json!({ "frames": sequence(12, 14, 96), "horizon_ms": 400 }).to_string(),
@@ -461,7 +426,7 @@ async fn the_api_key_guards_everything_but_health() {
 async fn a_full_queue_answers_503_with_retry_after_at_once() {
     let (fake, gate, _) = Fake::new("cpu");
     let o = ServerOptions { max_batch: 1, queue: 2, max_sequences: 1, ..opts() };
-    let s = Arc::new(TestServer::start(Box::new(fake), None, o, true).await);
+    let s = Arc::new(TestServer::logged(Box::new(fake), None, o, true).await);
     gate.set(true);
     let entered = gate.entered.load(Ordering::SeqCst);
     let send = |seed| {
@@ -491,7 +456,7 @@ async fn a_full_queue_answers_503_with_retry_after_at_once() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_panicking_backend_does_not_kill_the_server() {
     let (fake, _, _) = Fake::new("cpu");
-    let s = TestServer::start(Box::new(fake), None, opts(), true).await;
+    let s = TestServer::logged(Box::new(fake), None, opts(), true).await;
     let mut bad = sequence(5, 10, 66);
     bad[9][0] = PANIC_VALUE as f64;
     let bad = json!({ "frames": bad }).to_string();
@@ -512,7 +477,7 @@ async fn a_panicking_backend_does_not_kill_the_server() {
 async fn a_device_failure_marks_not_ready_or_falls_back_to_the_cpu() {
     // Without a fallback: the failed batch gets 503 and the server stays not ready.
     let (fake, _, fail) = Fake::new("gpu");
-    let s = TestServer::start(Box::new(fake), None, opts(), true).await;
+    let s = TestServer::logged(Box::new(fake), None, opts(), true).await;
     fail.store(true, Ordering::SeqCst);
     let r = s.post(single(7)).await;
     assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "device_error"));
@@ -528,7 +493,7 @@ async fn a_device_failure_marks_not_ready_or_falls_back_to_the_cpu() {
     // With one: the batch is retried on the CPU, and the server says so.
     let (fake, _, fail) = Fake::new("gpu");
     let fallback: Fallback = Box::new(|| Ok(cpu()));
-    let s = TestServer::start(Box::new(fake), Some(fallback), opts(), true).await;
+    let s = TestServer::logged(Box::new(fake), Some(fallback), opts(), true).await;
     let m = s.metrics().await;
     assert_eq!(sample(&m, "posecast_backend_info", &[("backend", "gpu"), ("adapter", "Fake gpu")]), Some(1.0));
     fail.store(true, Ordering::SeqCst);
@@ -551,7 +516,7 @@ async fn a_device_failure_marks_not_ready_or_falls_back_to_the_cpu() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn readyz_is_503_until_the_warm_up_forecast() {
-    let s = TestServer::start(cpu(), None, opts(), false).await;
+    let s = TestServer::logged(cpu(), None, opts(), false).await;
     assert_eq!(s.get("/healthz").await.status, 200);
     let r = s.get("/readyz").await;
     assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (503, "not_ready"));
@@ -587,7 +552,7 @@ async fn readyz_is_503_until_the_warm_up_forecast() {
 async fn shutdown_finishes_requests_in_flight() {
     let (fake, gate, _) = Fake::new("cpu");
     let o = ServerOptions { max_batch: 1, max_sequences: 1, ..opts() };
-    let mut s = TestServer::start(Box::new(fake), None, o, true).await;
+    let mut s = TestServer::logged(Box::new(fake), None, o, true).await;
     gate.set(true);
     let entered = gate.entered.load(Ordering::SeqCst);
     let bodies: Vec<String> = (0..6).map(|i| single(100 + i)).collect();
@@ -602,9 +567,9 @@ async fn shutdown_finishes_requests_in_flight() {
     }
     // One sequence in the blocked forward, five queued: all six are in flight.
     wait_for("a forward and the rest queued", || gate.entered.load(Ordering::SeqCst) > entered && s.server.queue_depth() == 5).await;
-    let _ = s.stop.take().unwrap().send(());
+    s.request_stop();
     tokio::time::sleep(Duration::from_millis(100)).await;
-    assert!(!s.task.is_finished(), "returned with requests in flight");
+    assert!(!s.is_finished(), "returned with requests in flight");
     assert!(Connection::open(&s.url).await.is_err(), "still accepting after shutdown began");
     gate.set(false);
     for (t, want) in tasks.into_iter().zip(&want) {
@@ -612,7 +577,7 @@ async fn shutdown_finishes_requests_in_flight() {
         assert_eq!(r.status, 200, "{}", r.text());
         assert_close(&r.json().unwrap(), want, 1e-5, "drained");
     }
-    tokio::time::timeout(Duration::from_secs(20), &mut s.task).await.expect("serve returns").unwrap().unwrap();
+    s.join(Duration::from_secs(20)).await;
 }
 
 /// `posecast serve` on random weights with JSON logs on a free loopback port, plus `extra`
@@ -1126,7 +1091,7 @@ async fn v2_errors_are_clear_and_in_the_protocols_body() {
     s.stop().await;
 
     // Not warmed up: live, not ready, and infer refused with a retry hint.
-    let cold = TestServer::start(cpu(), None, opts(), false).await;
+    let cold = TestServer::logged(cpu(), None, opts(), false).await;
     assert_eq!(cold.get("/v2/health/live").await.status, 200);
     for path in ["/v2/health/ready".to_string(), format!("/v2/models/{name}/ready")] {
         let r = cold.get(&path).await;
@@ -1346,7 +1311,7 @@ async fn idle_connections_are_closed_after_the_idle_timeout() {
     assert_eq!(sample(&m, "posecast_connections_closed_total", &[("reason", "idle_timeout")]), Some(2.0), "{m}");
     // A busy connection is not idle: a request answered after more than the idle timeout.
     let (fake, gate, _) = Fake::new("cpu");
-    let slow = TestServer::start(Box::new(fake), None, ServerOptions { idle_timeout: Duration::from_secs(1), ..opts() }, true).await;
+    let slow = TestServer::logged(Box::new(fake), None, ServerOptions { idle_timeout: Duration::from_secs(1), ..opts() }, true).await;
     gate.set(true);
     let url = slow.url.clone();
     let task = tokio::spawn(async move { Connection::open(&url).await.unwrap().post_json("/predict", &[], single(8)).await.unwrap() });
@@ -1455,7 +1420,7 @@ async fn a_non_finite_forecast_is_a_422_never_nulls() {
     // A backend whose forecast is not finite (here: NaN on a magic input) gets a 422 naming
     // the sequence, not a 200 full of nulls; the other requests are unaffected.
     let (fake, _, _) = Fake::new("cpu");
-    let s = TestServer::start(Box::new(fake), None, opts(), true).await;
+    let s = TestServer::logged(Box::new(fake), None, opts(), true).await;
     let mut poisoned = sequence(2, 10, 66);
     poisoned[9][0] = NAN_VALUE as f64;
     let r = s.post(json!({ "sequences": [sequence(1, 10, 66), poisoned] }).to_string()).await;

@@ -1,19 +1,20 @@
 //! Streaming sessions (`GET /v1/stream`), against real servers on ephemeral 127.0.0.1 ports
 //! started in-process (random weights, CPU backend), with the tokio-tungstenite client.
 
+mod common;
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::Duration;
 
+use common::TestServer;
 use futures_util::{SinkExt, StreamExt};
 use posecast::backend::{Backend, BackendError};
 use posecast::config::ModelConfig;
-use posecast::server::client::{Connection, HttpUrl};
-use posecast::server::{Server, ServerOptions};
+use posecast::server::ServerOptions;
 use posecast::{CpuBackend, ModelWeights};
 use serde_json::{json, Value};
-use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::oneshot;
+use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::{Error as WsError, Message};
@@ -26,51 +27,23 @@ fn weights() -> &'static ModelWeights {
     W.get_or_init(|| ModelWeights::random(&ModelConfig::paper(10, 25), 1))
 }
 
-struct TestServer {
-    addr: std::net::SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<std::io::Result<()>>,
-}
-
 impl TestServer {
-    async fn start(backend: Box<dyn Backend>, opts: ServerOptions) -> Self {
-        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let server = Server::new(backend, None, opts).unwrap();
-        server.warm_up().await.unwrap();
-        let (stop, rx) = oneshot::channel::<()>();
-        let task = tokio::spawn(server.serve(listener, async move {
-            let _ = rx.await;
-        }));
-        TestServer { addr, stop: Some(stop), task }
-    }
-
     async fn cpu(opts: ServerOptions) -> Self {
-        Self::start(Box::new(CpuBackend::new(weights())), opts).await
+        Self::start(Box::new(CpuBackend::new(weights())), None, opts, true).await
     }
 
-    fn url(&self) -> String {
-        format!("ws://{}/v1/stream", self.addr)
-    }
-
-    async fn http(&self) -> Connection {
-        Connection::open(&HttpUrl::parse(&format!("http://{}/", self.addr)).unwrap()).await.unwrap()
+    fn ws_url(&self) -> String {
+        format!("ws://{}/v1/stream", self.addr())
     }
 
     async fn post(&self, body: &Value) -> Value {
-        let r = self.http().await.post_json("/predict", &[], body.to_string()).await.unwrap();
+        let r = self.conn().await.post_json("/predict", &[], body.to_string()).await.unwrap();
         assert_eq!(r.status, 200, "{}", r.text());
         r.json().unwrap()
     }
 
-    async fn metrics(&self) -> String {
-        let r = self.http().await.get("/metrics", &[]).await.unwrap();
-        assert_eq!(r.status, 200);
-        r.text()
-    }
-
     async fn connect(&self) -> Ws {
-        tokio_tungstenite::connect_async(self.url()).await.expect("the upgrade succeeds").0
+        tokio_tungstenite::connect_async(self.ws_url()).await.expect("the upgrade succeeds").0
     }
 
     /// A session with `config` accepted.
@@ -80,17 +53,6 @@ impl TestServer {
         let ready = next_json(&mut ws).await;
         assert!(ready["ready"].is_object(), "{ready}");
         ws
-    }
-
-    fn request_stop(&mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-    }
-
-    async fn stop(mut self) {
-        self.request_stop();
-        tokio::time::timeout(Duration::from_secs(30), self.task).await.expect("serve returns").unwrap().unwrap();
     }
 }
 
@@ -331,24 +293,24 @@ async fn over_max_sessions_the_upgrade_is_refused_with_503() {
         ("sec-websocket-version", "13"),
         ("sec-websocket-key", "dGhlIHNhbXBsZSBub25jZQ=="),
     ];
-    let r = s.http().await.get("/v1/stream", &upgrade).await.unwrap();
+    let r = s.conn().await.get("/v1/stream", &upgrade).await.unwrap();
     assert_eq!(r.status, 503);
     let v = r.json().unwrap();
     assert_eq!(error_code(&v), "too_many_sessions");
     assert!(r.headers.get("retry-after").is_some());
-    match tokio_tungstenite::connect_async(s.url()).await {
+    match tokio_tungstenite::connect_async(s.ws_url()).await {
         Err(WsError::Http(resp)) => assert_eq!(resp.status(), 503),
         other => panic!("expected a 503, got {:?}", other.map(|_| ())),
     }
     // A plain GET is told what the endpoint needs.
-    let plain = s.http().await.get("/v1/stream", &[]).await.unwrap();
+    let plain = s.conn().await.get("/v1/stream", &[]).await.unwrap();
     assert_eq!(plain.status, 426);
     assert_eq!(error_code(&plain.json().unwrap()), "upgrade_required");
     // One closed makes room for another.
     drop(a);
     let mut opened = None;
     for _ in 0..100 {
-        if let Ok((mut ws, _)) = tokio_tungstenite::connect_async(s.url()).await {
+        if let Ok((mut ws, _)) = tokio_tungstenite::connect_async(s.ws_url()).await {
             send(&mut ws, &json!({})).await;
             assert!(next_json(&mut ws).await["ready"].is_object());
             opened = Some(ws);
@@ -390,8 +352,8 @@ async fn a_slow_consumer_gets_the_newest_forecast_and_the_rest_are_dropped_and_c
     // A client with a small receive buffer that reads nothing while it sends.
     let socket = tokio::net::TcpSocket::new_v4().unwrap();
     socket.set_recv_buffer_size(4096).unwrap();
-    let stream = socket.connect(s.addr).await.unwrap();
-    let request = s.url().into_client_request().unwrap();
+    let stream = socket.connect(s.addr()).await.unwrap();
+    let request = s.ws_url().into_client_request().unwrap();
     let (mut ws, _) = tokio_tungstenite::client_async(request, MaybeTlsStream::Plain(stream)).await.unwrap();
     send(&mut ws, &json!({})).await;
     assert!(next_json(&mut ws).await["ready"].is_object());
@@ -463,14 +425,14 @@ async fn a_slow_consumer_gets_the_newest_forecast_and_the_rest_are_dropped_and_c
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_api_key_applies_to_the_upgrade() {
     let s = TestServer::cpu(ServerOptions { api_key: Some("s3cret".into()), ..opts() }).await;
-    match tokio_tungstenite::connect_async(s.url()).await {
+    match tokio_tungstenite::connect_async(s.ws_url()).await {
         Err(WsError::Http(resp)) => assert_eq!(resp.status(), 401),
         other => panic!("expected a 401, got {:?}", other.map(|_| ())),
     }
-    let mut wrong = s.url().into_client_request().unwrap();
+    let mut wrong = s.ws_url().into_client_request().unwrap();
     wrong.headers_mut().insert("authorization", "Bearer nope".parse().unwrap());
     assert!(matches!(tokio_tungstenite::connect_async(wrong).await, Err(WsError::Http(r)) if r.status() == 401));
-    let mut right = s.url().into_client_request().unwrap();
+    let mut right = s.ws_url().into_client_request().unwrap();
     right.headers_mut().insert("x-api-key", "s3cret".parse().unwrap());
     let (mut ws, _) = tokio_tungstenite::connect_async(right).await.unwrap();
     send(&mut ws, &json!({})).await;
@@ -526,7 +488,7 @@ impl Backend for Gated {
 async fn shutdown_sends_the_forecasts_in_flight_then_close_frames() {
     let gate = Arc::new(Gate::default());
     let backend = Gated { inner: CpuBackend::new(weights()), gate: gate.clone() };
-    let mut s = TestServer::start(Box::new(backend), opts()).await;
+    let mut s = TestServer::start(Box::new(backend), None, opts(), true).await;
     let mut a = s.session(json!({})).await;
     let mut b = s.session(json!({})).await;
     let frames = walk(11, 10);
@@ -546,7 +508,7 @@ async fn shutdown_sends_the_forecasts_in_flight_then_close_frames() {
     assert!(gate.entered.load(Ordering::SeqCst) > entered, "the forward never started");
     s.request_stop();
     tokio::time::sleep(Duration::from_millis(200)).await;
-    assert!(!s.task.is_finished(), "the server stopped with a forecast in flight");
+    assert!(!s.is_finished(), "the server stopped with a forecast in flight");
     gate.set(false);
     let got = next_json(&mut a).await;
     assert_eq!(got["t_ms"].as_f64(), Some(360.0), "{got}");

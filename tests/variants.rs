@@ -12,13 +12,12 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
-use common::{max_abs_diff, random_input};
+use common::{max_abs_diff, random_input, TestServer};
 use posecast::backend::Backend;
 use posecast::config::TimLayout;
 use posecast::data::skeleton::CMU;
 use posecast::gpu::{adapter, GpuBackend, GpuOptions};
-use posecast::server::client::{Connection, HttpUrl};
-use posecast::server::{Server, ServerOptions};
+use posecast::server::ServerOptions;
 use posecast::train::{train, TrainOptions};
 use posecast::{eval, CpuBackend, ModelWeights};
 use serde_json::json;
@@ -68,24 +67,10 @@ fn gpu(w: &ModelWeights) -> Option<GpuBackend> {
     Some(GpuBackend::new(w, &opts).expect("an adapter exists, so the model uploads"))
 }
 
-/// An in-process server on 127.0.0.1 for these weights (CPU backend); returns its URL and
-/// the channel that stops it.
-async fn serve(w: &ModelWeights) -> (HttpUrl, tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<std::io::Result<()>>) {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
+/// An in-process server on 127.0.0.1 for these weights (CPU backend).
+async fn serve(w: &ModelWeights) -> TestServer {
     let opts = ServerOptions { max_delay: Duration::from_millis(2), ..Default::default() };
-    let server = Server::new(Box::new(CpuBackend::new(w)), None, opts).unwrap();
-    server.warm_up().await.unwrap();
-    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(server.serve(listener, async move {
-        let _ = rx.await;
-    }));
-    (HttpUrl::parse(&format!("http://{addr}/")).unwrap(), stop, task)
-}
-
-async fn stop(stop: tokio::sync::oneshot::Sender<()>, task: tokio::task::JoinHandle<std::io::Result<()>>) {
-    let _ = stop.send(());
-    tokio::time::timeout(Duration::from_secs(30), task).await.expect("serve returns").unwrap().unwrap();
+    TestServer::start(Box::new(CpuBackend::new(w)), None, opts, true).await
 }
 
 fn frames(n: usize, width: usize, seed: u32) -> Vec<Vec<f32>> {
@@ -132,8 +117,8 @@ async fn a_trained_5_10_15_model_loads_on_cpu_gpu_and_the_server() {
     }
 
     // Over HTTP: /v1/models names the banks, /predict takes 15 frames.
-    let (url, tx, task) = serve(&w).await;
-    let mut conn = Connection::open(&url).await.unwrap();
+    let server = serve(&w).await;
+    let mut conn = server.conn().await;
     let models = conn.get("/v1/models", &[]).await.unwrap();
     let m: serde_json::Value = serde_json::from_str(&models.text()).unwrap();
     let m = &m["models"][0];
@@ -159,7 +144,7 @@ async fn a_trained_5_10_15_model_loads_on_cpu_gpu_and_the_server() {
     assert!(max_abs_diff(&forecast[0], &first) < 1e-3);
     let short = conn.post_json("/predict", &[], json!({ "frames": frames(10, 66, 7) }).to_string()).await.unwrap();
     assert_eq!(short.status, 422, "10 frames are too few for a 15-frame model");
-    stop(tx, task).await;
+    server.stop().await;
 }
 
 #[test]
@@ -217,8 +202,8 @@ async fn a_cmu_model_trains_scores_and_serves_the_cmu_skeleton() {
     assert!(eval::evaluate(&cpu, data.path(), posecast::data::Protocol::Standard, &["walking"]).is_err());
 
     // Over HTTP: the CMU layouts, 114-value frames in and out; Human3.6M frames refused.
-    let (url, tx, task) = serve(&w).await;
-    let mut conn = Connection::open(&url).await.unwrap();
+    let server = serve(&w).await;
+    let mut conn = server.conn().await;
     let m: serde_json::Value = serde_json::from_str(&conn.get("/v1/models", &[]).await.unwrap().text()).unwrap();
     let m = &m["models"][0];
     assert_eq!(m["skeleton"], "cmu");
@@ -246,5 +231,5 @@ async fn a_cmu_model_trains_scores_and_serves_the_cmu_skeleton() {
     let h36m = conn.post_json("/predict", &[], json!({ "frames": frames(10, 96, 3) }).to_string()).await.unwrap();
     assert_eq!(h36m.status, 422);
     assert!(h36m.text().contains("layout_needs_model") && h36m.text().contains("h36m-32"), "{}", h36m.text());
-    stop(tx, task).await;
+    server.stop().await;
 }

@@ -1,9 +1,17 @@
-//! Helpers shared by the integration tests.
+//! Helpers shared by the integration tests: where `../shared` is, safetensors reads, the
+//! plain oracle of the model, and [`TestServer`], an in-process server on 127.0.0.1.
 #![allow(dead_code)]
 
 use std::path::PathBuf;
+use std::time::Duration;
 
+use posecast::backend::Backend;
+use posecast::server::batcher::Fallback;
+use posecast::server::client::{Connection, HttpUrl};
+use posecast::server::{Server, ServerOptions};
 use posecast::ModelWeights;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
 
 /// `../shared` beside the checkout (or `POSECAST_SHARED`), when it is there. When it is
 /// not, the calling test skips, or fails under `POSECAST_REQUIRE_SHARED=1` (CI sets it: a
@@ -108,4 +116,71 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 pub fn random_input(n: usize, seed: u32) -> Vec<f32> {
     let mut mt = rand_mt::Mt::new(seed);
     (0..n).map(|_| (mt.next_u32() as f32 / u32::MAX as f32 - 0.5) * 1000.0).collect()
+}
+
+/// A [`Server`] serving on an ephemeral 127.0.0.1 port, in the test's runtime, until
+/// [`TestServer::stop`]. Test files add their own request helpers in `impl TestServer` blocks.
+pub struct TestServer {
+    pub url: HttpUrl,
+    pub server: Server,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl TestServer {
+    /// Serve `backend` with `opts`; `warm`: warm it up first (else `/readyz` answers 503 until
+    /// the test calls `server.warm_up()`).
+    pub async fn start(backend: Box<dyn Backend>, fallback: Option<Fallback>, opts: ServerOptions, warm: bool) -> Self {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let server = Server::new(backend, fallback, opts).unwrap();
+        if warm {
+            server.warm_up().await.unwrap();
+        }
+        let (stop, rx) = oneshot::channel::<()>();
+        let task = tokio::spawn(server.clone().serve(listener, async move {
+            let _ = rx.await;
+        }));
+        let url = HttpUrl::parse(&format!("http://{addr}/")).unwrap();
+        TestServer { url, server, stop: Some(stop), task }
+    }
+
+    pub fn addr(&self) -> std::net::SocketAddr {
+        self.url.addr
+    }
+
+    /// A fresh HTTP/1 connection to the server.
+    pub async fn conn(&self) -> Connection {
+        Connection::open(&self.url).await.unwrap()
+    }
+
+    /// The Prometheus text of `GET /metrics`.
+    pub async fn metrics(&self) -> String {
+        let r = self.conn().await.get("/metrics", &[]).await.unwrap();
+        assert_eq!(r.status, 200);
+        r.text()
+    }
+
+    /// Begin the graceful shutdown, without waiting for it.
+    pub fn request_stop(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+    }
+
+    /// Whether `serve` has returned.
+    pub fn is_finished(&self) -> bool {
+        self.task.is_finished()
+    }
+
+    /// Wait (at most `within`) for `serve` to return, which it must do without error.
+    pub async fn join(self, within: Duration) {
+        tokio::time::timeout(within, self.task).await.expect("serve returns").unwrap().unwrap();
+    }
+
+    /// Shut down and wait for it (30 s at most).
+    pub async fn stop(mut self) {
+        self.request_stop();
+        self.join(Duration::from_secs(30)).await;
+    }
 }
