@@ -13,6 +13,8 @@
 #                                                   and phase, 240 s for schemathesis in all)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+LIB_TAG="tests/api:"
+source tests/lib.sh
 max_examples="${1:-25}"
 max_seconds="${2:-240}"
 venv="${POSECAST_API_VENV:-target/api-venv}"
@@ -25,20 +27,9 @@ sudo_cmd=""
 [ "$(id -u)" -eq 0 ] || sudo_cmd="sudo"
 have_schemathesis=1
 if ! "$venv/bin/schemathesis" --version 2>/dev/null | grep -q "$schemathesis_version"; then
-  if ! python3 -m venv "$venv" >/dev/null 2>&1; then
-    echo "tests/api: installing python3-venv" >&2
-    $sudo_cmd apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq python3-venv >/dev/null
-    python3 -m venv "$venv"
-  fi
-  echo "tests/api: installing schemathesis $schemathesis_version into $venv" >&2
-  if ! "$venv/bin/pip" install -q --disable-pip-version-check "schemathesis==$schemathesis_version" >target/api-pip.log 2>&1; then
-    if grep -qiE "connection|resolve|network|timed out|No matching distribution" target/api-pip.log; then
-      have_schemathesis=0
-      skipped+=("schemathesis: PyPI cannot be reached ($(tail -n1 target/api-pip.log))")
-    else
-      cat target/api-pip.log >&2
-      exit 1
-    fi
+  if ! python_venv_with "$venv" target/api-pip.log "schemathesis==$schemathesis_version"; then
+    have_schemathesis=0
+    skipped+=("schemathesis: PyPI cannot be reached ($(tail -n1 target/api-pip.log))")
   fi
 fi
 have_promtool=1
@@ -51,7 +42,6 @@ if ! command -v promtool >/dev/null 2>&1; then
 fi
 
 # --- a real server ---------------------------------------------------------------------------
-cargo build -q --bin posecast
 log=target/api-serve.log
 # The live page's demo windows are served from ../shared's S5 when it is there; without them
 # a valid GET /v1/demo/windows/{action}/{index} is a 404, so the positive-acceptance check is
@@ -68,23 +58,8 @@ else
   } >"$config"
   skipped+=("positive_data_acceptance on demoWindow: no $demo_data/S5 for --demo-data")
 fi
-target/debug/posecast serve --backend cpu --weights weights/tim-h36m-10-25.safetensors \
-  --addr 127.0.0.1:0 --log-format json --max-sequences 8 "${demo_args[@]}" >"$log" 2>&1 &
-server=$!
-trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true' EXIT
-addr=""
-for _ in $(seq 1 600); do
-  addr=$(grep -o '"addr":"127.0.0.1:[0-9]*"' "$log" | head -n1 | cut -d'"' -f4 || true)
-  [ -n "$addr" ] && break
-  kill -0 "$server" 2>/dev/null || { cat "$log" >&2; echo "tests/api: the server exited" >&2; exit 1; }
-  sleep 0.1
-done
-[ -n "$addr" ] || { cat "$log" >&2; echo "tests/api: no 'listening' line" >&2; exit 1; }
-base="http://$addr"
-for _ in $(seq 1 600); do
-  [ "$(curl -s -o /dev/null -w '%{http_code}' "$base/readyz")" = 200 ] && break
-  sleep 0.1
-done
+serve_posecast "$log" --max-sequences 8 "${demo_args[@]}"
+base="http://$ADDR"
 echo "tests/api: posecast serve on $base (cpu, weights/tim-h36m-10-25.safetensors${demo_args[*]:+, ${demo_args[*]}})"
 
 status=0

@@ -11,6 +11,8 @@
 #   tests/browser/run.sh [VIRTUAL_MS]   (default 6000: virtual time the page gets to play)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+LIB_TAG="tests/browser:"
+source tests/lib.sh
 budget_ms="${1:-6000}"
 out=target/browser
 mkdir -p "$out"
@@ -46,24 +48,9 @@ if [ ! -d "$data/S5" ]; then
 fi
 
 # --- a real server -------------------------------------------------------------------------------
-cargo build -q --bin posecast
 log="$out/serve.log"
-target/debug/posecast serve --backend cpu --weights weights/tim-h36m-10-25.safetensors \
-  --addr 127.0.0.1:0 --log-format json --demo-data "$data" >"$log" 2>&1 &
-server=$!
-trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true' EXIT
-addr=""
-for _ in $(seq 1 1200); do
-  addr=$(grep -o '"addr":"127.0.0.1:[0-9]*"' "$log" | head -n1 | cut -d'"' -f4 || true)
-  [ -n "$addr" ] && break
-  kill -0 "$server" 2>/dev/null || { cat "$log" >&2; echo "tests/browser: the server exited" >&2; exit 1; }
-  sleep 0.1
-done
-[ -n "$addr" ] || { cat "$log" >&2; echo "tests/browser: no 'listening' line" >&2; exit 1; }
-for _ in $(seq 1 600); do
-  [ "$(curl -s -o /dev/null -w '%{http_code}' "http://$addr/readyz")" = 200 ] && break
-  sleep 0.1
-done
+serve_posecast "$log" --demo-data "$data"
+addr=$ADDR
 echo "tests/browser: posecast serve on http://$addr with --demo-data $data; $($browser --version)"
 
 # --- the page, replaying S5 walking window 0, through POST /predict, then through /v1/stream -------

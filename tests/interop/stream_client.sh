@@ -11,6 +11,8 @@
 # when PyPI cannot be reached to install it. Any other failure fails the script.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+LIB_TAG="[stream_client.sh]"
+source tests/lib.sh
 venv="${POSECAST_STREAM_VENV:-target/stream-venv}"
 shared="${POSECAST_SHARED:-../shared}"
 fixture="$shared/fixtures/pose-estimators/mhformer_sample_video_3d.json"
@@ -22,42 +24,14 @@ say() { echo "[stream_client.sh] $*" >&2; }
 mkdir -p target
 
 if ! "$venv/bin/python" -c "import websockets, sys; sys.exit(websockets.__version__ != '$websockets_version')" >/dev/null 2>&1; then
-  if ! python3 -m venv "$venv" >/dev/null 2>&1; then
-    say "installing python3-venv"
-    sudo_cmd=""; [ "$(id -u)" -eq 0 ] || sudo_cmd=sudo
-    $sudo_cmd apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq python3-venv >/dev/null
-    python3 -m venv "$venv"
-  fi
-  say "installing websockets $websockets_version into $venv"
-  if ! "$venv/bin/pip" install -q --disable-pip-version-check "websockets==$websockets_version" >target/stream-pip.log 2>&1; then
-    if grep -qiE "connection|resolve|network|timed out|No matching distribution" target/stream-pip.log; then
-      echo "SKIPPED: tests/interop/stream_client.sh: PyPI cannot be reached to install websockets ($(tail -n1 target/stream-pip.log))"
-      exit 0
-    fi
-    cat target/stream-pip.log >&2
-    exit 1
+  if ! python_venv_with "$venv" target/stream-pip.log "websockets==$websockets_version"; then
+    echo "SKIPPED: tests/interop/stream_client.sh: PyPI cannot be reached to install websockets ($(tail -n1 target/stream-pip.log))"
+    exit 0
   fi
 fi
 
-cargo build -q --bin posecast
-log=target/stream-serve.log
-target/debug/posecast serve --backend cpu --weights weights/tim-h36m-10-25.safetensors \
-  --addr 127.0.0.1:0 --log-format json >"$log" 2>&1 &
-server=$!
-trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true' EXIT
-addr=""
-for _ in $(seq 1 600); do
-  addr=$(grep -o '"addr":"127.0.0.1:[0-9]*"' "$log" | head -n1 | cut -d'"' -f4 || true)
-  [ -n "$addr" ] && break
-  kill -0 "$server" 2>/dev/null || { cat "$log" >&2; say "FAILED: the server exited"; exit 1; }
-  sleep 0.1
-done
-[ -n "$addr" ] || { cat "$log" >&2; say "FAILED: no 'listening' line"; exit 1; }
-for i in $(seq 1 600); do
-  target/debug/posecast healthcheck --url "http://$addr/readyz" --timeout-s 1 >/dev/null 2>&1 && break
-  [ "$i" = 600 ] && { say "FAILED: not ready after 60 s"; exit 1; }
-  sleep 0.1
-done
+serve_posecast target/stream-serve.log
+addr=$ADDR
 
 out=target/stream-client.out
 last=target/stream-client-last.json
