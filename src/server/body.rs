@@ -154,7 +154,7 @@ mod tests {
         let two = serde_json::json!({ "sequences": [vec![vec![1.5; 66]; 10], vec![vec![2.5; 96]; 12]] }).to_string();
         assert_eq!(extract(&s, Some("application/json"), two).await, Ok(2));
         // Large enough to be parsed on the blocking pool, with the same answer.
-        let big = serde_json::json!({ "sequences": vec![vec![vec![1234.567_890_123_4_f64; 96]; 10]; 8] }).to_string();
+        let big = serde_json::json!({ "sequences": vec![vec![vec![-1234.567890123_f64; 96]; 10]; 8] }).to_string();
         assert!(big.len() > OFFLOAD_BODY_BYTES);
         assert_eq!(extract(&s, Some("application/json"), big).await, Ok(8));
     }
