@@ -4,6 +4,10 @@
 //! machine-readable, `message` is for people. The Open Inference Protocol routes (`/v2/...`,
 //! [`crate::server::v2`]) answer the same errors with the same statuses through [`V2Error`],
 //! in that protocol's body shape `{"error": "message"}`, which its clients expect.
+//!
+//! The failures of the layers below come in through `From` (a request the parser refused, a
+//! failed forward, a reply the batcher dropped, an offloaded task that failed), so handlers
+//! and extractors pass them on with `?`.
 
 use axum::extract::rejection::BytesRejection;
 use axum::http::{header, HeaderValue, StatusCode};

@@ -4,16 +4,16 @@
 //! with graceful shutdown. Each module has one job:
 //!
 //! - [`options`]: [`ServerOptions`], their defaults and validation, [`ServerError`].
-//! - [`state`]: the `AppState` every handler shares, and the one path from a parsed
+//! - `state`: the `AppState` every handler shares, and the one path from a parsed
 //!   request to the model through the [`batcher`] (`run_batch`).
-//! - [`router`]: the route table (method, path, handler, open or behind the key), the
+//! - `router`: the route table (method, path, handler, open or behind the key), the
 //!   [`Router`] built from it with its layers and fallbacks, [`routes`].
-//! - [`handlers`]: `POST /predict`, `/healthz`, `/readyz`, `/metrics`, `/v1/models`,
+//! - `handlers`: `POST /predict`, `/healthz`, `/readyz`, `/metrics`, `/v1/models`,
 //!   `/openapi.json`.
-//! - [`body`]: the typed extractor of the forecast body (`ForecastBody`: content type,
+//! - `body`: the typed extractor of the forecast body (`ForecastBody`: content type,
 //!   readiness, body limit and deadline, parsed with [`crate::forecast::parse_request`], the
 //!   same code as `posecast predict`) and the JSON response.
-//! - [`auth`]: the API key; [`observe`]: request ids, the access log, the request metrics.
+//! - `auth`: the API key; `observe`: request ids, the access log, the request metrics.
 //! - [`error`]: [`error::ApiError`] maps every failure to its status and JSON body, in one
 //!   place; the other errors (a failed forward, a dropped reply, a failed worker task) come
 //!   into it through `From`, so handlers are a few lines of `?`.

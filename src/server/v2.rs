@@ -8,6 +8,8 @@
 //!   [`ForecastRequest`] with `sequences` and goes through [`forecast::prepare`], so it is
 //!   validated exactly as `POST /predict` is (a frame may also hold 96 values, all 32
 //!   joints, and the output then has 96 too); `parameters.horizon_ms` shortens the forecast.
+//!   Its body is checked and parsed by the `InferBody` extractor, the path's model name by
+//!   `ServedModel` (also on the metadata routes), so the handlers only answer.
 //!
 //! Policy: tensors travel as JSON (`data`, flat row-major or nested). Triton's binary tensor
 //! extension is refused with a clear 415 rather than misread; a requested output's
