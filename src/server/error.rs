@@ -4,12 +4,17 @@
 //! machine-readable, `message` is for people. The Open Inference Protocol routes (`/v2/...`,
 //! [`crate::server::v2`]) answer the same errors with the same statuses through [`V2Error`],
 //! in that protocol's body shape `{"error": "message"}`, which its clients expect.
+//!
+//! The failures of the layers below come in through `From` (a request the parser refused, a
+//! failed forward, a reply the batcher dropped, an offloaded task that failed), so handlers
+//! and extractors pass them on with `?`.
 
 use axum::extract::rejection::BytesRejection;
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde_json::json;
 
+use super::batcher::ForwardError;
 use crate::forecast::RequestError;
 
 #[derive(Debug, thiserror::Error)]
@@ -172,6 +177,31 @@ impl ApiError {
         } else {
             ApiError::BodyRead(rejection.body_text())
         }
+    }
+}
+
+/// A forward that failed: the device's failures keep their codes, the rest are internal.
+impl From<ForwardError> for ApiError {
+    fn from(e: ForwardError) -> Self {
+        match e {
+            ForwardError::Device(m) => ApiError::Device(m),
+            ForwardError::OutOfMemory(m) => ApiError::OutOfMemory(m),
+            e => ApiError::Internal(e.to_string()),
+        }
+    }
+}
+
+/// A reply the batcher dropped unanswered: it has stopped.
+impl From<tokio::sync::oneshot::error::RecvError> for ApiError {
+    fn from(_: tokio::sync::oneshot::error::RecvError) -> Self {
+        ApiError::ShuttingDown
+    }
+}
+
+/// Work offloaded to the blocking pool that panicked or was cancelled.
+impl From<tokio::task::JoinError> for ApiError {
+    fn from(e: tokio::task::JoinError) -> Self {
+        ApiError::Internal(format!("worker task: {e}"))
     }
 }
 

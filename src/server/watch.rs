@@ -37,7 +37,7 @@ use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use tokio::sync::broadcast;
 
-use super::AppState;
+use super::state::AppState;
 use crate::server::error::ApiError;
 
 /// Messages a watcher may fall behind its session before it skips ahead.

@@ -16,6 +16,8 @@
 #   tests/browser/run.sh [VIRTUAL_MS]   (default 6000: virtual time the page gets to play)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+LIB_TAG="tests/browser:"
+source tests/lib.sh
 budget_ms="${1:-6000}"
 out=target/browser
 mkdir -p "$out"
@@ -56,39 +58,15 @@ venv="${POSECAST_STREAM_VENV:-target/stream-venv}"
 websockets_version="15.0.1"
 ensure_websockets_venv() {
   "$venv/bin/python" -c "import websockets, sys; sys.exit(websockets.__version__ != '$websockets_version')" >/dev/null 2>&1 && return 0
-  python3 -m venv "$venv" >/dev/null 2>&1 || {
-    $sudo_cmd apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq python3-venv >/dev/null
-    python3 -m venv "$venv"
-  }
-  if ! "$venv/bin/pip" install -q --disable-pip-version-check "websockets==$websockets_version" >"$out/pip.log" 2>&1; then
-    if grep -qiE "connection|resolve|network|timed out|No matching distribution" "$out/pip.log"; then
-      echo "tests/browser: SKIPPED the driven scenarios (files picked and dropped, a session watched): PyPI cannot be reached to install websockets ($(tail -n1 "$out/pip.log"))"
-      return 1
-    fi
-    cat "$out/pip.log" >&2
-    exit 1
-  fi
+  python_venv_with "$venv" "$out/pip.log" "websockets==$websockets_version" && return 0
+  echo "tests/browser: SKIPPED the driven scenarios (files picked and dropped, a session watched): PyPI cannot be reached to install websockets ($(tail -n1 "$out/pip.log"))"
+  return 1
 }
 
 # --- a real server -------------------------------------------------------------------------------
-cargo build -q --bin posecast
 log="$out/serve.log"
-target/debug/posecast serve --backend cpu --weights weights/tim-h36m-10-25.safetensors \
-  --addr 127.0.0.1:0 --log-format json --demo-data "$data" >"$log" 2>&1 &
-server=$!
-trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true' EXIT
-addr=""
-for _ in $(seq 1 1200); do
-  addr=$(grep -o '"addr":"127.0.0.1:[0-9]*"' "$log" | head -n1 | cut -d'"' -f4 || true)
-  [ -n "$addr" ] && break
-  kill -0 "$server" 2>/dev/null || { cat "$log" >&2; echo "tests/browser: the server exited" >&2; exit 1; }
-  sleep 0.1
-done
-[ -n "$addr" ] || { cat "$log" >&2; echo "tests/browser: no 'listening' line" >&2; exit 1; }
-for _ in $(seq 1 600); do
-  [ "$(curl -s -o /dev/null -w '%{http_code}' "http://$addr/readyz")" = 200 ] && break
-  sleep 0.1
-done
+serve_posecast "$log" --demo-data "$data"
+addr=$ADDR
 echo "tests/browser: posecast serve on http://$addr with --demo-data $data; $($browser --version)"
 
 # --- the page, replaying S5 walking window 0, through POST /predict, then through /v1/stream -------
