@@ -26,9 +26,37 @@ pub enum BackendKind {
     Gpu,
 }
 
+/// What a running backend is ([`Backend::kind`]); [`BackendKind`] is what a command asks
+/// for, and its `auto` opens one of these. Shown as `cpu`, `gpu` or `baseline`: the strings of
+/// the logs, the `backend` of `/v1/models` and of `posecast bench --json`, and the `backend`
+/// label of the server's metrics.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunningKind {
+    Cpu,
+    Gpu,
+    /// Not a model: a baseline such as zero-velocity, scored like one.
+    Baseline,
+}
+
+impl RunningKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunningKind::Cpu => "cpu",
+            RunningKind::Gpu => "gpu",
+            RunningKind::Baseline => "baseline",
+        }
+    }
+}
+
+impl std::fmt::Display for RunningKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 pub trait Backend: Send + Sync {
-    /// `cpu` or `gpu`.
-    fn kind(&self) -> &'static str;
+    fn kind(&self) -> RunningKind;
     /// The device that runs the forward (CPU model, GPU adapter name and driver).
     fn device_name(&self) -> String;
     fn config(&self) -> &ModelConfig;
@@ -75,5 +103,20 @@ pub fn open(weights: &crate::weights::ModelWeights, kind: BackendKind, adapter: 
                 Ok(Box::new(crate::cpu::CpuBackend::new(weights)))
             }
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RunningKind;
+
+    /// The strings logs, `/v1/models`, bench reports and metric labels have always carried.
+    #[test]
+    fn running_kinds_show_and_serialise_as_before() {
+        for (kind, text) in [(RunningKind::Cpu, "cpu"), (RunningKind::Gpu, "gpu"), (RunningKind::Baseline, "baseline")] {
+            assert_eq!(kind.to_string(), text);
+            assert_eq!(kind.as_str(), text);
+            assert_eq!(serde_json::to_value(kind).unwrap(), serde_json::json!(text));
+        }
     }
 }

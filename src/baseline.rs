@@ -1,7 +1,7 @@
 //! The zero-velocity baseline: every future frame repeats the last observed pose. It is the
 //! floor any forecaster must beat, and scores the evaluation pipeline independently of a model.
 
-use crate::backend::{Backend, BackendError};
+use crate::backend::{Backend, BackendError, RunningKind};
 use crate::config::ModelConfig;
 
 pub struct ZeroVelocity {
@@ -22,8 +22,8 @@ impl ZeroVelocity {
 }
 
 impl Backend for ZeroVelocity {
-    fn kind(&self) -> &'static str {
-        "baseline"
+    fn kind(&self) -> RunningKind {
+        RunningKind::Baseline
     }
     fn device_name(&self) -> String {
         "none".into()

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use crate::backend::{Backend, BackendKind};
+use crate::backend::{Backend, BackendKind, RunningKind};
 use crate::config::ModelConfig;
 use crate::weights::ModelWeights;
 
@@ -119,7 +119,7 @@ pub struct BatchResult {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
-    pub backend: String,
+    pub backend: RunningKind,
     pub adapter: String,
     pub results: Vec<BatchResult>,
 }
@@ -212,7 +212,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         tracing::debug!(batch = b, calls = r.calls, "measured");
         results.push(r);
     }
-    let report = BenchReport { backend: model.kind().to_string(), adapter: model.device_name(), results };
+    let report = BenchReport { backend: model.kind(), adapter: model.device_name(), results };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
@@ -243,7 +243,7 @@ mod tests {
     #[test]
     fn json_has_the_documented_shape() {
         let r = BenchReport {
-            backend: "gpu".into(),
+            backend: RunningKind::Gpu,
             adapter: "x".into(),
             results: vec![BatchResult { batch: 1, forecasts_per_s: 2.0, latency_ms: Latency { p50: 1.0, p99: 2.0 }, calls: 3 }],
         };

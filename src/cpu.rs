@@ -261,8 +261,8 @@ pub fn fast_tanh(x: f32) -> f32 {
 }
 
 impl Backend for CpuBackend {
-    fn kind(&self) -> &'static str {
-        "cpu"
+    fn kind(&self) -> crate::backend::RunningKind {
+        crate::backend::RunningKind::Cpu
     }
     fn device_name(&self) -> String {
         format!("CPU ({} threads)", self.threads)

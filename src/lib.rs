@@ -30,7 +30,7 @@ pub mod test_skips;
 pub mod train;
 pub mod weights;
 
-pub use backend::{Backend, BackendError, BackendKind};
+pub use backend::{Backend, BackendError, BackendKind, RunningKind};
 pub use config::ModelConfig;
 pub use cpu::CpuBackend;
 pub use gpu::{GpuBackend, GpuOptions};

@@ -391,7 +391,7 @@ fn load_backend(weights: &Path, kind: BackendKind, adapter: Option<&str>) -> Res
     let w = ModelWeights::load(weights).with_context(|| format!("loading {}", weights.display()))?;
     forecast::check_model(&w.config).map_err(anyhow::Error::msg)?;
     let backend = posecast::backend::open(&w, kind, adapter)?;
-    tracing::info!(backend = backend.kind(), device = %backend.device_name(), model = %w.config.name, "backend ready");
+    tracing::info!(backend = backend.kind().as_str(), device = %backend.device_name(), model = %w.config.name, "backend ready");
     Ok(backend)
 }
 

@@ -8,7 +8,7 @@ mod common;
 use std::sync::{Arc, OnceLock};
 
 use common::{max_abs_diff, random_input, shared, tensor};
-use posecast::backend::{Backend, BackendError, BackendKind};
+use posecast::backend::{Backend, BackendError, BackendKind, RunningKind};
 use posecast::config::TimBank;
 use posecast::data::Protocol;
 use posecast::gpu::{adapter, GpuBackend, GpuContext, GpuOptions};
@@ -214,7 +214,7 @@ fn bad_adapter_name_is_no_adapter() {
     }
     // Auto never fails for want of a GPU: it falls back to the CPU.
     let auto = posecast::backend::open(&w, BackendKind::Auto, Some("no-such-adapter-xyz")).unwrap();
-    assert_eq!(auto.kind(), "cpu");
+    assert_eq!(auto.kind(), RunningKind::Cpu);
 }
 
 #[test]
@@ -224,7 +224,7 @@ fn open_gpu_picks_an_adapter_by_name() {
     // The first word of the shared adapter's name, in upper case: matching ignores case.
     let word = ctx.adapter_info().name.split_whitespace().next().unwrap_or("").to_uppercase();
     let g = posecast::backend::open(&w, BackendKind::Gpu, Some(&word)).unwrap();
-    assert_eq!(g.kind(), "gpu");
+    assert_eq!(g.kind(), RunningKind::Gpu);
     assert!(g.device_name().to_uppercase().contains(&word), "{} vs {word}", g.device_name());
     assert!(g.device_name().contains(&format!("{:?}", ctx.adapter_info().backend)));
 }

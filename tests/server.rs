@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-use posecast::backend::{Backend, BackendError};
+use posecast::backend::{Backend, BackendError, RunningKind};
 use posecast::config::ModelConfig;
 use posecast::server::batcher::Fallback;
 use posecast::server::client::{Connection, HttpResponse, HttpUrl};
@@ -218,7 +218,7 @@ struct Fake {
     inner: CpuBackend,
     gate: Arc<Gate>,
     fail_device: Arc<AtomicBool>,
-    kind: &'static str,
+    kind: RunningKind,
 }
 
 const PANIC_VALUE: f32 = 424242.0;
@@ -226,14 +226,14 @@ const PANIC_VALUE: f32 = 424242.0;
 const NAN_VALUE: f32 = 434343.0;
 
 impl Fake {
-    fn new(kind: &'static str) -> (Self, Arc<Gate>, Arc<AtomicBool>) {
+    fn new(kind: RunningKind) -> (Self, Arc<Gate>, Arc<AtomicBool>) {
         let (gate, fail) = (Arc::new(Gate::default()), Arc::new(AtomicBool::new(false)));
         (Fake { inner: CpuBackend::new(weights()), gate: gate.clone(), fail_device: fail.clone(), kind }, gate, fail)
     }
 }
 
 impl Backend for Fake {
-    fn kind(&self) -> &'static str {
+    fn kind(&self) -> RunningKind {
         self.kind
     }
     fn device_name(&self) -> String {
@@ -459,7 +459,7 @@ async fn the_api_key_guards_everything_but_health() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_answers_503_with_retry_after_at_once() {
-    let (fake, gate, _) = Fake::new("cpu");
+    let (fake, gate, _) = Fake::new(RunningKind::Cpu);
     let o = ServerOptions { max_batch: 1, queue: 2, max_sequences: 1, ..opts() };
     let s = Arc::new(TestServer::start(Box::new(fake), None, o, true).await);
     gate.set(true);
@@ -490,7 +490,7 @@ async fn a_full_queue_answers_503_with_retry_after_at_once() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_panicking_backend_does_not_kill_the_server() {
-    let (fake, _, _) = Fake::new("cpu");
+    let (fake, _, _) = Fake::new(RunningKind::Cpu);
     let s = TestServer::start(Box::new(fake), None, opts(), true).await;
     let mut bad = sequence(5, 10, 66);
     bad[9][0] = PANIC_VALUE as f64;
@@ -511,7 +511,7 @@ async fn a_panicking_backend_does_not_kill_the_server() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_device_failure_marks_not_ready_or_falls_back_to_the_cpu() {
     // Without a fallback: the failed batch gets 503 and the server stays not ready.
-    let (fake, _, fail) = Fake::new("gpu");
+    let (fake, _, fail) = Fake::new(RunningKind::Gpu);
     let s = TestServer::start(Box::new(fake), None, opts(), true).await;
     fail.store(true, Ordering::SeqCst);
     let r = s.post(single(7)).await;
@@ -526,7 +526,7 @@ async fn a_device_failure_marks_not_ready_or_falls_back_to_the_cpu() {
     s.stop().await;
 
     // With one: the batch is retried on the CPU, and the server says so.
-    let (fake, _, fail) = Fake::new("gpu");
+    let (fake, _, fail) = Fake::new(RunningKind::Gpu);
     let fallback: Fallback = Box::new(|| Ok(cpu()));
     let s = TestServer::start(Box::new(fake), Some(fallback), opts(), true).await;
     let m = s.metrics().await;
@@ -585,7 +585,7 @@ async fn readyz_is_503_until_the_warm_up_forecast() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_finishes_requests_in_flight() {
-    let (fake, gate, _) = Fake::new("cpu");
+    let (fake, gate, _) = Fake::new(RunningKind::Cpu);
     let o = ServerOptions { max_batch: 1, max_sequences: 1, ..opts() };
     let mut s = TestServer::start(Box::new(fake), None, o, true).await;
     gate.set(true);
@@ -1345,7 +1345,7 @@ async fn idle_connections_are_closed_after_the_idle_timeout() {
     let m = s.server.metrics_text();
     assert_eq!(sample(&m, "posecast_connections_closed_total", &[("reason", "idle_timeout")]), Some(2.0), "{m}");
     // A busy connection is not idle: a request answered after more than the idle timeout.
-    let (fake, gate, _) = Fake::new("cpu");
+    let (fake, gate, _) = Fake::new(RunningKind::Cpu);
     let slow = TestServer::start(Box::new(fake), None, ServerOptions { idle_timeout: Duration::from_secs(1), ..opts() }, true).await;
     gate.set(true);
     let url = slow.url.clone();
@@ -1454,7 +1454,7 @@ async fn a_non_finite_forecast_is_a_422_never_nulls() {
     s.stop().await;
     // A backend whose forecast is not finite (here: NaN on a magic input) gets a 422 naming
     // the sequence, not a 200 full of nulls; the other requests are unaffected.
-    let (fake, _, _) = Fake::new("cpu");
+    let (fake, _, _) = Fake::new(RunningKind::Cpu);
     let s = TestServer::start(Box::new(fake), None, opts(), true).await;
     let mut poisoned = sequence(2, 10, 66);
     poisoned[9][0] = NAN_VALUE as f64;

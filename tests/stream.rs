@@ -6,7 +6,7 @@ use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
-use posecast::backend::{Backend, BackendError};
+use posecast::backend::{Backend, BackendError, RunningKind};
 use posecast::config::ModelConfig;
 use posecast::server::client::{Connection, HttpUrl};
 use posecast::server::{Server, ServerOptions};
@@ -507,8 +507,8 @@ struct Gated {
 }
 
 impl Backend for Gated {
-    fn kind(&self) -> &'static str {
-        "cpu"
+    fn kind(&self) -> RunningKind {
+        RunningKind::Cpu
     }
     fn device_name(&self) -> String {
         "gated cpu".into()

@@ -576,8 +576,8 @@ fn upload_weights(ctx: &GpuContext, w: &ModelWeights) -> Result<Weights, Backend
 }
 
 impl Backend for GpuBackend {
-    fn kind(&self) -> &'static str {
-        "gpu"
+    fn kind(&self) -> crate::backend::RunningKind {
+        crate::backend::RunningKind::Gpu
     }
 
     fn device_name(&self) -> String {

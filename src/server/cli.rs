@@ -10,7 +10,7 @@ use axum::body::Bytes;
 use axum::http::{Method, StatusCode};
 use tokio::sync::oneshot;
 
-use crate::backend::{self, BackendKind};
+use crate::backend::{self, BackendKind, RunningKind};
 use crate::config::ModelConfig;
 use crate::server::client::{self, HttpUrl};
 use crate::server::{bench, stream_bench, Server, ServerOptions};
@@ -278,11 +278,11 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     }
     let model = backend::open(&weights, args.backend, args.adapter.as_deref())?;
     tracing::info!(
-        model = %weights.config.name, backend = model.kind(), adapter = %model.device_name(),
+        model = %weights.config.name, backend = model.kind().as_str(), adapter = %model.device_name(),
         "weights loaded"
     );
     // A GPU server falls back to the CPU after a device failure.
-    let fallback: Option<crate::server::batcher::Fallback> = (model.kind() != "cpu").then(|| {
+    let fallback: Option<crate::server::batcher::Fallback> = (model.kind() != RunningKind::Cpu).then(|| {
         let weights = weights.clone();
         Box::new(move || Ok(Box::new(crate::cpu::CpuBackend::new(&weights)) as Box<dyn backend::Backend>))
             as crate::server::batcher::Fallback
