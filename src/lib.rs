@@ -9,12 +9,14 @@
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity; [`render`]: pictures of
 //!   a forecast on a test window (`posecast render`).
 //! - `train` (feature `train`): the candle trainer.
-//! - [`server`]: `posecast serve`, the HTTP server with dynamic batching.
+//! - [`server`]: `posecast serve`, the HTTP server with dynamic batching; [`client`]: the
+//!   tools that talk to a running one (`healthcheck`, `bench-http`, `bench-stream`).
 //! - [`test_skips`]: how a test that cannot run here records its skip.
 
 pub mod backend;
 pub mod baseline;
 pub mod bench;
+pub mod client;
 pub mod config;
 pub mod cpu;
 pub mod data;

@@ -5,8 +5,8 @@ mod common;
 
 use std::sync::{Arc, OnceLock};
 
+use posecast::client::{Connection, HttpResponse, HttpUrl};
 use posecast::config::ModelConfig;
-use posecast::server::client::{Connection, HttpResponse, HttpUrl};
 use posecast::server::demo::DemoSet;
 use posecast::server::{Server, ServerOptions};
 use posecast::{CpuBackend, ModelWeights};

@@ -11,9 +11,9 @@ use std::sync::{Arc, Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use posecast::backend::{Backend, BackendError, RunningKind};
+use posecast::client::{Connection, HttpResponse, HttpUrl};
 use posecast::config::ModelConfig;
 use posecast::server::batcher::Fallback;
-use posecast::server::client::{Connection, HttpResponse, HttpUrl};
 use posecast::server::{Server, ServerOptions};
 use posecast::{forecast, CpuBackend, ModelWeights};
 use serde_json::{json, Value};

@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
 use posecast::backend::{Backend, BackendError, RunningKind};
+use posecast::client::{Connection, HttpUrl};
 use posecast::config::ModelConfig;
-use posecast::server::client::{Connection, HttpUrl};
 use posecast::server::{Server, ServerOptions};
 use posecast::{CpuBackend, ModelWeights};
 use serde_json::{json, Value};

@@ -14,10 +14,10 @@ use std::time::Duration;
 
 use common::{max_abs_diff, random_input};
 use posecast::backend::Backend;
+use posecast::client::{Connection, HttpUrl};
 use posecast::config::TimLayout;
 use posecast::data::skeleton::CMU;
 use posecast::gpu::{adapter, GpuBackend, GpuOptions};
-use posecast::server::client::{Connection, HttpUrl};
 use posecast::server::{Server, ServerOptions};
 use posecast::train::{train, TrainOptions};
 use posecast::{eval, CpuBackend, ModelWeights};

@@ -6,14 +6,14 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use axum::body::Bytes;
-use axum::http::{Method, StatusCode};
 use tokio::sync::oneshot;
 
 use crate::backend::{self, BackendKind, RunningKind};
 use crate::config::ModelConfig;
-use crate::server::client::{self, HttpUrl};
-use crate::server::{bench, stream_bench, Server, ServerOptions};
+use crate::client::bench_http as bench;
+use crate::client::bench_stream as stream_bench;
+use crate::client::{healthcheck as health, HttpUrl};
+use crate::server::{Server, ServerOptions};
 use crate::weights::ModelWeights;
 
 /// Where `serve` looks for weights unless told otherwise (relative to the working directory).
@@ -331,28 +331,14 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     outcome
 }
 
-/// The `/healthz` URL of the server that `serve` would start with this `POSECAST_ADDR`.
-fn default_health_url(addr: Option<&str>) -> Result<String> {
-    let port = match addr {
-        None => 8080,
-        Some(a) => a.parse::<SocketAddr>().with_context(|| format!("POSECAST_ADDR {a:?} is not an address like 0.0.0.0:8080"))?.port(),
-    };
-    Ok(format!("http://127.0.0.1:{port}/healthz"))
-}
-
 pub fn healthcheck(args: HealthcheckArgs) -> Result<()> {
-    let url_text = match args.url {
+    let url = match args.url {
         Some(u) => u,
-        None => default_health_url(std::env::var("POSECAST_ADDR").ok().as_deref())?,
+        None => health::default_url(std::env::var("POSECAST_ADDR").ok().as_deref())?,
     };
-    let url = HttpUrl::parse(&url_text)?;
-    let timeout = Duration::from_secs_f64(args.timeout_s.clamp(0.1, 60.0));
+    let timeout = health::timeout(args.timeout_s)?;
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let r = rt.block_on(client::request(&url, Method::GET, &[], Bytes::new(), timeout))?;
-    if r.status != StatusCode::OK {
-        bail!("{url_text} answered {}: {}", r.status, r.text());
-    }
-    Ok(())
+    rt.block_on(health::probe(&url, timeout))
 }
 
 pub fn bench_http(args: BenchHttpArgs) -> Result<()> {

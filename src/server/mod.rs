@@ -17,9 +17,7 @@
 //! listener, and decide when it warms up.
 
 pub mod batcher;
-pub mod bench;
 pub mod cli;
-pub mod client;
 pub mod conn;
 pub mod demo;
 pub mod error;
@@ -27,7 +25,6 @@ pub mod metrics;
 pub mod openapi;
 pub mod page;
 pub mod stream;
-pub mod stream_bench;
 pub mod v2;
 
 use std::future::Future;

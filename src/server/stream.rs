@@ -662,7 +662,7 @@ mod tests {
         o.put(2, "b".into(), &m); // older than the one waiting: dropped
         assert_eq!(o.take().as_deref(), Some("c"));
         assert_eq!(o.take(), None);
-        let dropped = crate::server::bench::metric_sum(&m.render(), "posecast_stream_forecasts_dropped_total{reason=\"superseded\"}");
+        let dropped = crate::client::load::metric_sum(&m.render(), "posecast_stream_forecasts_dropped_total{reason=\"superseded\"}");
         assert_eq!(dropped, 2.0);
     }
 

@@ -15,7 +15,8 @@ use axum::body::Bytes;
 use axum::http::StatusCode;
 use serde::Serialize;
 
-use crate::server::client::{Connection, HttpUrl};
+use super::http::{Connection, HttpUrl};
+use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, percentile, ready_model};
 
 pub struct BenchOptions {
     /// The server's base URL; requests go to `/predict`, `/readyz`, `/v1/models`, `/metrics`.
@@ -133,24 +134,6 @@ impl BenchReport {
     }
 }
 
-/// Sum of every sample of `name` (all label sets) in Prometheus text.
-pub fn metric_sum(text: &str, name: &str) -> f64 {
-    text.lines()
-        .filter(|l| !l.starts_with('#'))
-        .filter_map(|l| {
-            let rest = l.strip_prefix(name)?;
-            let value = if rest.starts_with('{') {
-                rest.rsplit_once('}')?.1
-            } else if rest.starts_with(' ') {
-                rest
-            } else {
-                return None;
-            };
-            value.split_whitespace().next()?.parse::<f64>().ok()
-        })
-        .sum()
-}
-
 #[derive(Clone, Copy, Default)]
 struct Snapshot {
     forward_sum: f64,
@@ -201,53 +184,24 @@ fn request_body(seed: u32, sequences: usize, frames: usize, width: usize) -> Byt
     Bytes::from(body.to_string())
 }
 
-/// Wait (up to 60 s) for the server's `/readyz`, then read the first model of `/v1/models`;
-/// the connection stays open for the caller's metrics snapshots. Shared by `bench-http` and
-/// `bench-stream`.
-pub(crate) async fn ready_model(url: &HttpUrl, headers: &[(&str, &str)]) -> Result<(Connection, serde_json::Value)> {
-    let mut control = Connection::open(url).await.context("the server does not answer")?;
-    let wait_until = Instant::now() + Duration::from_secs(60);
-    loop {
-        let r = control.get("/readyz", headers).await?;
-        if r.status == StatusCode::OK {
-            break;
+impl BenchOptions {
+    /// Loopback only, 1 to 1024 clients per level, bounded levels, 1 to 4096 sequences a request.
+    pub fn validate(&self) -> Result<()> {
+        check_loopback("bench-http", self.url.addr.ip())?;
+        if self.concurrency.is_empty() || self.concurrency.iter().any(|&c| c == 0 || c > 1024) {
+            bail!("--concurrency: 1 to 1024 clients per level");
         }
-        if Instant::now() > wait_until {
-            bail!("the server is not ready after 60 s: {} {}", r.status, r.text());
+        check_level_seconds(self.seconds, self.warmup_seconds)?;
+        if self.sequences == 0 || self.sequences > 4096 {
+            bail!("--sequences: 1 to 4096 per request");
         }
-        tokio::time::sleep(Duration::from_millis(200)).await;
+        Ok(())
     }
-    let models = control.get("/v1/models", headers).await?;
-    if models.status != StatusCode::OK {
-        bail!("GET /v1/models: {} {}", models.status, models.text());
-    }
-    let mut m = models.json()?;
-    Ok((control, m["models"][0].take()))
-}
-
-/// The `p` quantile (nearest rank) of latencies in microseconds, in ms.
-pub(crate) fn percentile(sorted: &[u32], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let i = ((sorted.len() as f64 * p).ceil() as usize).clamp(1, sorted.len()) - 1;
-    sorted[i] as f64 / 1e3
 }
 
 pub async fn run(opts: BenchOptions) -> Result<BenchReport> {
-    if !opts.url.addr.ip().is_loopback() {
-        bail!("bench-http only sends load to loopback addresses (127.0.0.0/8, ::1), not {}", opts.url.addr.ip());
-    }
-    if opts.concurrency.is_empty() || opts.concurrency.iter().any(|&c| c == 0 || c > 1024) {
-        bail!("--concurrency: 1 to 1024 clients per level");
-    }
-    if !(opts.seconds > 0.0 && opts.seconds <= 600.0 && (0.0..=60.0).contains(&opts.warmup_seconds)) {
-        bail!("--seconds must be in (0, 600] and --warmup-seconds in [0, 60]");
-    }
-    if opts.sequences == 0 || opts.sequences > 4096 {
-        bail!("--sequences: 1 to 4096 per request");
-    }
-    let auth = opts.api_key.as_ref().map(|k| format!("Bearer {k}"));
+    opts.validate()?;
+    let auth = bearer(opts.api_key.as_deref());
     let headers: Vec<(&str, &str)> = auth.iter().map(|a| ("authorization", a.as_str())).collect();
 
     let (mut control, model) = ready_model(&opts.url, &headers).await?;
@@ -368,19 +322,29 @@ pub async fn run(opts: BenchOptions) -> Result<BenchReport> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn sums_samples_over_labels() {
-        let t = "# TYPE x_sum counter\nx_sum 1.5\nx_sum{a=\"b c\"} 2\nx_summary 9\nx_count 4\n";
-        assert_eq!(metric_sum(t, "x_sum"), 3.5);
-        assert_eq!(metric_sum(t, "x_count"), 4.0);
-        assert_eq!(metric_sum(t, "x_sum{a=\"b c\"}"), 2.0);
+    fn options(url: &str) -> BenchOptions {
+        BenchOptions {
+            url: HttpUrl::parse(url).unwrap(),
+            concurrency: vec![1, 16, 64],
+            seconds: 5.0,
+            warmup_seconds: 1.0,
+            max_requests: 1_000_000,
+            sequences: 1,
+            api_key: None,
+        }
     }
 
     #[test]
-    fn percentiles() {
-        let v: Vec<u32> = (1..=100).map(|x| x * 1000).collect();
-        assert_eq!(percentile(&v, 0.5), 50.0);
-        assert_eq!(percentile(&v, 0.99), 99.0);
-        assert_eq!(percentile(&v, 1.0), 100.0);
+    fn options_are_checked_before_any_request() {
+        assert!(options("http://127.0.0.1:8080").validate().is_ok());
+        let refused = |o: BenchOptions| o.validate().unwrap_err().to_string();
+        assert!(refused(options("http://10.1.2.3:8080")).contains("only sends load to loopback"));
+        for concurrency in [vec![], vec![1, 0], vec![1025]] {
+            assert!(refused(BenchOptions { concurrency, ..options("http://127.0.0.1:8080") }).contains("--concurrency"));
+        }
+        for sequences in [0, 4097] {
+            assert!(refused(BenchOptions { sequences, ..options("http://127.0.0.1:8080") }).contains("--sequences"));
+        }
+        assert!(refused(BenchOptions { seconds: 0.0, ..options("http://127.0.0.1:8080") }).contains("--seconds"));
     }
 }

@@ -19,8 +19,8 @@ use serde::Serialize;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::Message;
 
-use crate::server::bench::{metric_sum, percentile, ready_model};
-use crate::server::client::{Connection, HttpUrl};
+use super::http::{Connection, HttpUrl};
+use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, percentile, ready_model};
 
 pub struct StreamBenchOptions {
     /// `ws://127.0.0.1:PORT/v1/stream`.
@@ -269,21 +269,26 @@ async fn snapshot(base: &HttpUrl, headers: &[(&str, &str)]) -> Option<Snapshot> 
     })
 }
 
+impl StreamBenchOptions {
+    /// A loopback `ws://` URL, 1 to 4096 sessions per level, 1 to 1000 fps (or 0), bounded
+    /// levels. Gives the URL's HTTP base, for `/readyz`, `/v1/models` and `/metrics`.
+    pub fn validate(&self) -> Result<HttpUrl> {
+        let base = http_base(&self.url)?;
+        check_loopback("bench-stream", base.addr.ip())?;
+        if self.sessions.is_empty() || self.sessions.iter().any(|&s| s == 0 || s > 4096) {
+            bail!("--sessions: 1 to 4096 per level");
+        }
+        if !(self.fps == 0.0 || (self.fps >= 1.0 && self.fps <= 1000.0)) {
+            bail!("--fps: 1 to 1000, or 0 for a closed loop");
+        }
+        check_level_seconds(self.seconds, self.warmup_seconds)?;
+        Ok(base)
+    }
+}
+
 pub async fn run(opts: StreamBenchOptions) -> Result<StreamBenchReport> {
-    let base = http_base(&opts.url)?;
-    if !base.addr.ip().is_loopback() {
-        bail!("bench-stream only sends load to loopback addresses (127.0.0.0/8, ::1), not {}", base.addr.ip());
-    }
-    if opts.sessions.is_empty() || opts.sessions.iter().any(|&s| s == 0 || s > 4096) {
-        bail!("--sessions: 1 to 4096 per level");
-    }
-    if !(opts.fps == 0.0 || (opts.fps >= 1.0 && opts.fps <= 1000.0)) {
-        bail!("--fps: 1 to 1000, or 0 for a closed loop");
-    }
-    if !(opts.seconds > 0.0 && opts.seconds <= 600.0 && (0.0..=60.0).contains(&opts.warmup_seconds)) {
-        bail!("--seconds must be in (0, 600] and --warmup-seconds in [0, 60]");
-    }
-    let auth = opts.api_key.as_ref().map(|k| format!("Bearer {k}"));
+    let base = opts.validate()?;
+    let auth = bearer(opts.api_key.as_deref());
     let headers: Vec<(&str, &str)> = auth.iter().map(|a| ("authorization", a.as_str())).collect();
     let (_, model) = ready_model(&base, &headers).await?;
     let input_n = model["input_n"].as_u64().context("/v1/models has no input_n")?;
@@ -362,5 +367,35 @@ mod tests {
         let b = http_base("ws://127.0.0.1:8080/v1/stream").unwrap();
         assert_eq!(b.addr.port(), 8080);
         assert!(http_base("wss://127.0.0.1:8080/v1/stream").is_err());
+    }
+
+    fn options(url: &str) -> StreamBenchOptions {
+        StreamBenchOptions {
+            url: url.into(),
+            sessions: vec![1, 16, 64],
+            fps: 25.0,
+            seconds: 5.0,
+            warmup_seconds: 1.0,
+            api_key: None,
+            p99_limit_ms: 40.0,
+        }
+    }
+
+    #[test]
+    fn options_are_checked_before_any_session() {
+        let base = options("ws://127.0.0.1:8080/v1/stream").validate().unwrap();
+        assert_eq!((base.addr.port(), base.path.as_str()), (8080, "/"));
+        let refused = |o: StreamBenchOptions| o.validate().unwrap_err().to_string();
+        assert!(refused(options("ws://192.168.0.9:8080/v1/stream")).contains("only sends load to loopback"));
+        assert!(refused(options("http://127.0.0.1:8080/v1/stream")).contains("give a ws:// URL"));
+        for sessions in [vec![], vec![0], vec![4097]] {
+            assert!(refused(StreamBenchOptions { sessions, ..options("ws://127.0.0.1:1/v1/stream") }).contains("--sessions"));
+        }
+        assert!(options("ws://127.0.0.1:1/v1/stream").validate().is_ok());
+        assert!(StreamBenchOptions { fps: 0.0, ..options("ws://127.0.0.1:1/v1/stream") }.validate().is_ok());
+        for fps in [0.5, 1000.5, f64::NAN] {
+            assert!(refused(StreamBenchOptions { fps, ..options("ws://127.0.0.1:1/v1/stream") }).contains("--fps"));
+        }
+        assert!(refused(StreamBenchOptions { warmup_seconds: 61.0, ..options("ws://127.0.0.1:1/v1/stream") }).contains("--warmup-seconds"));
     }
 }

@@ -1,5 +1,5 @@
-//! A small HTTP/1.1 client on hyper's connection API: `posecast healthcheck`,
-//! `posecast bench-http` and the server tests use it. Plain `http://` only.
+//! A small HTTP/1.1 client on hyper's connection API: `posecast healthcheck`, `bench-http`,
+//! `bench-stream` and the server tests use it. Plain `http://` only.
 
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::time::Duration;
