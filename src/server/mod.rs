@@ -17,7 +17,6 @@
 //! listener, and decide when it warms up.
 
 pub mod batcher;
-pub mod cli;
 pub mod conn;
 pub mod demo;
 pub mod error;

@@ -1,0 +1,39 @@
+//! `posecast compare-logs`: two per-epoch training logs side by side (ours against the
+//! authors' official run, say), averaged over the actions both score.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use posecast::eval::compare::{epoch_table, TrainingLog};
+
+#[derive(clap::Args)]
+pub struct CompareLogsArgs {
+    /// Our run's log (`posecast train --log`).
+    ours: PathBuf,
+    /// The log to hold it against, e.g. ../shared/reference-logs/tim_official_in10_out25.csv.
+    reference: PathBuf,
+    /// Row label for our log.
+    #[arg(long, default_value = "posecast")]
+    ours_label: String,
+    /// Row label for the reference log.
+    #[arg(long, default_value = "official")]
+    reference_label: String,
+    /// Add each log's mean over (up to) the last N epochs of ours that both logs have.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    mean_of_last: usize,
+    /// Average over these actions only (comma-separated; default: every action both logs
+    /// score), e.g. all but posing and smoking, which a contaminated run saw.
+    #[arg(long)]
+    actions: Option<String>,
+    /// Print Markdown instead of plain text.
+    #[arg(long)]
+    markdown: bool,
+}
+
+pub fn run(args: CompareLogsArgs) -> Result<()> {
+    let (ours, reference) = (TrainingLog::load(&args.ours)?, TrainingLog::load(&args.reference)?);
+    let only = args.actions.as_deref().map(posecast::data::h36m::parse_actions).transpose()?;
+    let table = epoch_table(&ours, &args.ours_label, &reference, &args.reference_label, args.mean_of_last, only.as_deref(), args.markdown)?;
+    print!("{table}");
+    Ok(())
+}

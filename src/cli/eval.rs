@@ -1,0 +1,158 @@
+//! `posecast eval`: MPJPE of a weight file or a baseline on a test protocol. Human3.6M S5 in
+//! the root frame (optionally beside a training log's epoch and zero-velocity), the same
+//! windows in the world frame, or CMU-Mocap's test files beside zero-velocity.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Result};
+use posecast::backend::{Backend, BackendKind};
+use posecast::baseline::ZeroVelocity;
+use posecast::data::skeleton::H36M;
+use posecast::data::Protocol;
+use posecast::eval;
+use posecast::eval::compare::{Comparison, TrainingLog};
+
+use super::dataset::DatasetArg;
+use super::model::{load_backend, warn_of_test_leaks};
+use super::output::{print_json_pretty, print_report};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Baseline {
+    ZeroVelocity,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalFrame {
+    Root,
+    World,
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Human3.6M directory (S1 ... S11 with `{action}_{n}.txt[.gz]`), or a CMU-Mocap one
+    /// (`train/`, `test/`) with `--dataset cmu`.
+    #[arg(long)]
+    data: PathBuf,
+    /// The test protocol: Human3.6M S5, or CMU-Mocap's test files (the paper's Table 3,
+    /// beside zero-velocity). Default: the weights' own skeleton (h36m for a baseline).
+    #[arg(long, value_enum)]
+    dataset: Option<DatasetArg>,
+    #[arg(long, conflicts_with = "baseline", required_unless_present = "baseline")]
+    weights: Option<PathBuf>,
+    #[arg(long, value_enum)]
+    baseline: Option<Baseline>,
+    /// Observed frames (for a baseline; a weight file sets its own).
+    #[arg(long, default_value_t = 10)]
+    input_n: usize,
+    #[arg(long, default_value_t = 25)]
+    output_n: usize,
+    #[arg(long, value_enum, default_value = "standard")]
+    protocol: Protocol,
+    /// `world`: keep the recordings' real root motion and score in world coordinates
+    /// (standard windows; posecast with its root forecast, zero- and constant velocity).
+    #[arg(long, value_enum, default_value = "root", conflicts_with_all = ["compare_log", "with_zero_velocity", "baseline"])]
+    frame: EvalFrame,
+    /// Actions to score, comma-separated, or `all`.
+    #[arg(long, default_value = "all")]
+    actions: String,
+    #[arg(long, value_enum, default_value = "cpu")]
+    backend: BackendKind,
+    /// GPU adapter to use, by a substring of its name.
+    #[arg(long)]
+    adapter: Option<String>,
+    /// Print the report as JSON instead of a table.
+    #[arg(long, conflicts_with_all = ["markdown", "compare_log", "with_zero_velocity"])]
+    json: bool,
+    /// Print Markdown tables (as in the README) instead of plain text.
+    #[arg(long)]
+    markdown: bool,
+    /// Per-epoch training log to compare with, action by action: the authors' (as in
+    /// `../shared/reference-logs`) or one `posecast train --log` wrote.
+    #[arg(long, requires = "weights")]
+    compare_log: Option<PathBuf>,
+    /// The log's epoch to compare with (default: its last).
+    #[arg(long, requires = "compare_log")]
+    compare_epoch: Option<u32>,
+    /// Row label for the log (default: its file name); the epoch is appended.
+    #[arg(long, requires = "compare_log")]
+    compare_label: Option<String>,
+    /// Also score the zero-velocity baseline on the same windows and show it alongside.
+    #[arg(long, requires = "weights")]
+    with_zero_velocity: bool,
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    // Read the log first: a bad path fails before minutes of scoring, not after.
+    let log = args.compare_log.as_deref().map(TrainingLog::load).transpose()?;
+    let skeleton = args.dataset.map(DatasetArg::skeleton);
+    let model: Box<dyn Backend> = match (&args.weights, args.baseline) {
+        (Some(w), _) => load_backend(w, args.backend, args.adapter.as_deref())?,
+        (None, Some(Baseline::ZeroVelocity)) => {
+            Box::new(ZeroVelocity::for_skeleton(skeleton.unwrap_or(&H36M), args.input_n, args.output_n))
+        }
+        (None, None) => bail!("give --weights FILE or --baseline zero-velocity"),
+    };
+    let skeleton = skeleton.unwrap_or(model.config().skeleton);
+    if skeleton != model.config().skeleton {
+        bail!(
+            "{} forecasts the {} skeleton; it cannot be scored on {}",
+            model.config().name,
+            model.config().skeleton.dataset,
+            skeleton.dataset
+        );
+    }
+    if skeleton.name == "cmu" {
+        if args.frame == EvalFrame::World || log.is_some() || args.protocol != Protocol::Standard {
+            bail!("--dataset cmu scores the CMU test windows only (no --frame world, --compare-log or --protocol all)");
+        }
+        return cmu(&args, model.as_ref());
+    }
+    let actions = posecast::data::h36m::parse_actions(&args.actions)?;
+    if let Some(w) = &args.weights {
+        warn_of_test_leaks(w, &args.data)?;
+    }
+    if args.frame == EvalFrame::World {
+        if args.protocol != Protocol::Standard {
+            bail!("--frame world scores the standard windows only");
+        }
+        let report = eval::world::evaluate_world(model.as_ref(), &args.data, &actions)?;
+        return print_report(&report, args.json, |r| r.table(args.markdown));
+    }
+    let report = eval::evaluate(model.as_ref(), &args.data, args.protocol, &actions)?;
+    if args.json {
+        return print_json_pretty(&report);
+    }
+    if log.is_none() && !args.with_zero_velocity {
+        print!("{}", report.table(args.markdown));
+        return Ok(());
+    }
+    let label =
+        args.weights.as_deref().and_then(Path::file_stem).map_or("posecast".into(), |s| format!("posecast {}", s.to_string_lossy()));
+    let mut table = Comparison::new(&label, &report);
+    if let Some(log) = &log {
+        let name =
+            args.compare_label.clone().unwrap_or_else(|| log.path().file_stem().map_or("log".into(), |s| s.to_string_lossy().into_owned()));
+        table.push_log(&name, log, args.compare_epoch)?;
+    }
+    if args.with_zero_velocity {
+        let c = model.config();
+        let zero = ZeroVelocity::new(c.input_n, c.output_n);
+        table.push_report("zero-velocity", &eval::evaluate(&zero, &args.data, args.protocol, &actions)?);
+    }
+    print!("{}", table.render(args.markdown));
+    Ok(())
+}
+
+/// CMU-Mocap's test windows, each action beside zero-velocity on the same windows (unless
+/// `--json` or the model is itself a baseline).
+fn cmu(args: &EvalArgs, model: &dyn Backend) -> Result<()> {
+    let actions = posecast::data::cmu::parse_actions(&args.actions)?;
+    if let Some(w) = &args.weights {
+        warn_of_test_leaks(w, &args.data)?;
+    }
+    let report = eval::evaluate_cmu(model, &args.data, &actions)?;
+    let c = model.config();
+    let zero = ZeroVelocity::for_skeleton(c.skeleton, c.input_n, c.output_n);
+    let zero_report = (args.weights.is_some() && !args.json).then(|| eval::evaluate_cmu(&zero, &args.data, &actions)).transpose()?;
+    print_report(&report, args.json, |r| eval::cmu_table(r, zero_report.as_ref(), args.markdown))
+}

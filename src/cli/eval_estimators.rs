@@ -1,0 +1,45 @@
+//! `posecast eval-estimators`: the 22-joint model on real pose-estimator output (H36M-17
+//! fixtures), beside zero- and constant velocity.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use posecast::backend::BackendKind;
+use posecast::eval::estimators::{evaluate_fixture, load_fixture};
+
+use super::model::load_backend;
+use super::output::print_json_pretty;
+
+#[derive(clap::Args)]
+pub struct EvalEstimatorsArgs {
+    #[arg(long)]
+    weights: PathBuf,
+    /// Fixture files (`{"units", "frames": [[51 numbers], ...]}`), e.g.
+    /// ../shared/fixtures/pose-estimators/mhformer_sample_video_3d.json.
+    #[arg(long = "fixture", required = true)]
+    fixtures: Vec<PathBuf>,
+    #[arg(long)]
+    markdown: bool,
+    #[arg(long, conflicts_with = "markdown")]
+    json: bool,
+}
+
+pub fn run(args: EvalEstimatorsArgs) -> Result<()> {
+    let model = load_backend(&args.weights, BackendKind::Cpu, None)?;
+    let mut reports = Vec::new();
+    for path in &args.fixtures {
+        let (frames, units) = load_fixture(path)?;
+        let name = path.file_stem().map_or("fixture".into(), |s| s.to_string_lossy().into_owned());
+        let report = evaluate_fixture(model.as_ref(), &name, &frames, units == "m")?;
+        // Tables as each fixture is scored; JSON once, as one array.
+        if !args.json {
+            print!("{}", report.table(args.markdown));
+            println!();
+        }
+        reports.push(report);
+    }
+    if args.json {
+        print_json_pretty(&reports)?;
+    }
+    Ok(())
+}
