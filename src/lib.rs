@@ -9,12 +9,14 @@
 //! - [`eval`]: the paper's MPJPE protocol; [`baseline`]: zero-velocity; [`render`]: pictures of
 //!   a forecast on a test window (`posecast render`).
 //! - `train` (feature `train`): the candle trainer.
-//! - [`server`]: `posecast serve`, the HTTP server with dynamic batching.
+//! - [`server`]: `posecast serve`, the HTTP server with dynamic batching; [`client`]: the
+//!   tools that talk to a running one (`healthcheck`, `bench-http`, `bench-stream`).
 //! - [`test_skips`]: how a test that cannot run here records its skip.
 
 pub mod backend;
 pub mod baseline;
 pub mod bench;
+pub mod client;
 pub mod config;
 pub mod cpu;
 pub mod data;
@@ -30,7 +32,7 @@ pub mod test_skips;
 pub mod train;
 pub mod weights;
 
-pub use backend::{Backend, BackendError, BackendKind};
+pub use backend::{Backend, BackendError, BackendKind, RunningKind};
 pub use config::ModelConfig;
 pub use cpu::CpuBackend;
 pub use gpu::{GpuBackend, GpuOptions};

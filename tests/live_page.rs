@@ -6,8 +6,8 @@ mod common;
 use std::sync::{Arc, OnceLock};
 
 use common::TestServer;
+use posecast::client::{Connection, HttpResponse};
 use posecast::config::ModelConfig;
-use posecast::server::client::{Connection, HttpResponse};
 use posecast::server::demo::DemoSet;
 use posecast::server::ServerOptions;
 use posecast::{CpuBackend, ModelWeights};

@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use common::TestServer;
 use futures_util::{SinkExt, StreamExt};
-use posecast::backend::{Backend, BackendError};
+use posecast::backend::{Backend, BackendError, RunningKind};
 use posecast::config::ModelConfig;
 use posecast::server::ServerOptions;
 use posecast::{CpuBackend, ModelWeights};
@@ -470,8 +470,8 @@ struct Gated {
 }
 
 impl Backend for Gated {
-    fn kind(&self) -> &'static str {
-        "cpu"
+    fn kind(&self) -> RunningKind {
+        RunningKind::Cpu
     }
     fn device_name(&self) -> String {
         "gated cpu".into()

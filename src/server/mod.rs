@@ -34,10 +34,7 @@
 
 mod auth;
 pub mod batcher;
-pub mod bench;
 mod body;
-pub mod cli;
-pub mod client;
 pub mod conn;
 pub mod demo;
 pub mod error;
@@ -50,7 +47,6 @@ pub mod page;
 mod router;
 mod state;
 pub mod stream;
-pub mod stream_bench;
 pub mod v2;
 pub mod watch;
 

@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use posecast::backend::Backend;
+use posecast::client::{Connection, HttpUrl};
 use posecast::server::batcher::Fallback;
-use posecast::server::client::{Connection, HttpUrl};
 use posecast::server::{Server, ServerOptions};
 use posecast::ModelWeights;
 use tokio::net::TcpListener;
