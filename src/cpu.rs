@@ -14,16 +14,10 @@ use rayon::prelude::*;
 use crate::backend::{Backend, BackendError};
 use crate::config::ModelConfig;
 use crate::linalg::{matmul, matmul_pair, Pair, View};
-use crate::weights::ModelWeights;
+use crate::weights::{Affine, ModelWeights};
 
 /// Batches smaller than this run on one thread.
 const SMALL_BATCH: usize = 8;
-
-/// Per-(node, feature) affine: `y = x * scale + shift`.
-struct Affine {
-    scale: Vec<f32>,
-    shift: Vec<f32>,
-}
 
 struct Layer {
     /// (F, F) row-major, `x @ weight`.
@@ -48,7 +42,8 @@ struct Scratch {
 pub struct CpuBackend {
     config: ModelConfig,
     tim: Vec<(Vec<f32>, Vec<f32>)>,
-    bn0: Affine,
+    /// The first BatchNorm, folded.
+    bn1: Affine,
     /// Two layers per block: gc1 (+bn1, tanh), gc2 (+bn2, tanh, + residual).
     layers: Vec<Layer>,
     final_weight: Vec<f32>,
@@ -60,21 +55,12 @@ pub struct CpuBackend {
 impl CpuBackend {
     pub fn new(weights: &ModelWeights) -> Self {
         let c = weights.config.clone();
-        let eps = c.bn_eps;
-        let bn0 = {
-            let (scale, shift) = weights.bn1.folded_affine(eps, None);
-            Affine { scale, shift }
-        };
-        let mut layers = Vec::with_capacity(2 * c.blocks);
-        for b in &weights.blocks {
-            for (gc, bn) in [(&b.gc1, &b.bn1), (&b.gc2, &b.bn2)] {
-                let (scale, shift) = bn.folded_affine(eps, Some(&gc.bias));
-                layers.push(Layer { weight: gc.weight.clone(), att: gc.att.clone(), affine: Affine { scale, shift } });
-            }
-        }
+        let folded = weights.folded();
+        let layers =
+            folded.layers.into_iter().map(|l| Layer { weight: l.weight.to_vec(), att: l.att.to_vec(), affine: l.affine }).collect();
         CpuBackend {
             tim: weights.tim.iter().map(|t| (t.weight.clone(), t.bias.clone())).collect(),
-            bn0,
+            bn1: folded.bn1,
             layers,
             final_weight: weights.final_weight.clone(),
             final_bias: weights.final_bias.clone(),
@@ -135,7 +121,7 @@ impl CpuBackend {
             let seq = &input[(b * k + node) * n_in..(b * k + node + 1) * n_in];
             self.tim_features(seq, out);
             let off = node * f;
-            affine_tanh(out, &self.bn0.scale[off..off + f], &self.bn0.shift[off..off + f]);
+            affine_tanh(out, &self.bn1.scale[off..off + f], &self.bn1.shift[off..off + f]);
         });
 
         for (i, layer) in self.layers.iter().enumerate() {

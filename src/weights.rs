@@ -5,7 +5,7 @@
 //! the tensor shapes otherwise) and checks every tensor: present, float32, the right shape,
 //! finite. Any problem is a [`WeightError`] naming the tensor, never a panic.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, TensorView};
@@ -15,69 +15,14 @@ use crate::config::{ConfigError, ModelConfig, TimBank, PAPER_BANKS};
 use crate::data::audit::RecordingRef;
 use crate::data::skeleton::{Skeleton, H36M};
 
-/// BatchNorm1d parameters over the flattened (node, feature) vector.
-#[derive(Clone, Debug, PartialEq)]
-pub struct BatchNorm {
-    pub weight: Vec<f32>,
-    pub bias: Vec<f32>,
-    pub running_mean: Vec<f32>,
-    pub running_var: Vec<f32>,
-}
+pub mod fold;
+pub mod tree;
 
-impl BatchNorm {
-    /// Eval-mode BatchNorm as `y = x * scale + shift`, with a bias `pre_bias[f]` added to the
-    /// input first (the graph convolution's bias), folded in once at load.
-    pub fn folded_affine(&self, eps: f32, pre_bias: Option<&[f32]>) -> (Vec<f32>, Vec<f32>) {
-        let n = self.weight.len();
-        let mut scale = Vec::with_capacity(n);
-        let mut shift = Vec::with_capacity(n);
-        for i in 0..n {
-            let s = self.weight[i] / (self.running_var[i] + eps).sqrt();
-            let b = pre_bias.map_or(0.0, |p| p[i % p.len()]);
-            scale.push(s);
-            shift.push((b - self.running_mean[i]) * s + self.bias[i]);
-        }
-        (scale, shift)
-    }
-}
-
-/// A graph convolution `att @ (x @ weight) + bias`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct GraphConv {
-    /// (features_in, features_out), row-major, not transposed.
-    pub weight: Vec<f32>,
-    /// Learned adjacency (nodes, nodes), row-major.
-    pub att: Vec<f32>,
-    pub bias: Vec<f32>,
-}
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct GcBlock {
-    pub gc1: GraphConv,
-    pub bn1: BatchNorm,
-    pub gc2: GraphConv,
-    pub bn2: BatchNorm,
-}
-
-/// One TIM convolution bank: weight (filters, 1, kernel) flattened, bias (filters).
-#[derive(Clone, Debug, PartialEq)]
-pub struct ConvBank {
-    pub weight: Vec<f32>,
-    pub bias: Vec<f32>,
-}
-
-#[derive(Clone, Debug, PartialEq)]
-pub struct ModelWeights {
-    pub config: ModelConfig,
-    pub tim: Vec<ConvBank>,
-    pub bn1: BatchNorm,
-    pub blocks: Vec<GcBlock>,
-    /// (seq_len, features), row-major, as `nn.Linear` stores it.
-    pub final_weight: Vec<f32>,
-    pub final_bias: Vec<f32>,
-    /// `__metadata__` as read (or to be written).
-    pub metadata: BTreeMap<String, String>,
-}
+pub use fold::{Affine, Folded, FoldedLayer};
+pub use tree::{
+    batchnorm_layers, tensor_specs, BatchNorm, ConvBank, GcBlock, GraphConv, ModelWeights, Prefix, TensorKind, TensorSpec,
+    NUM_BATCHES_TRACKED,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum WeightError {
@@ -95,6 +40,8 @@ pub enum WeightError {
     NonFinite { name: String, index: usize },
     #[error("unexpected tensor `{0}`: not part of a TIM-GCN state_dict")]
     Unexpected(String),
+    #[error("inconsistent weights: {0}")]
+    Structure(String),
     #[error("metadata `{key}` = {value:?} is not valid: {why}")]
     Metadata { key: String, value: String, why: String },
     #[error(transparent)]
@@ -113,56 +60,10 @@ impl ModelWeights {
     }
 }
 
-pub fn conv_weight_name(i: usize) -> String {
-    format!("temporal_inception_mod.convolutions.{i}.conv.weight")
-}
-pub fn conv_bias_name(i: usize) -> String {
-    format!("temporal_inception_mod.convolutions.{i}.conv.bias")
-}
-
-const BN_PARTS: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
-
-/// Every tensor name and shape a model of this config has, in a stable order (excluding
-/// `num_batches_tracked`, which carries no weights).
+/// Every tensor name and shape a model of this config has, in the canonical order (excluding
+/// `num_batches_tracked`, which carries no weights): [`tensor_specs`] without the kinds.
 pub fn expected_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>)> {
-    let (k, f, t) = (c.nodes, c.features(), c.seq_len());
-    let mut out = Vec::new();
-    for (i, b) in c.banks.iter().enumerate() {
-        out.push((conv_weight_name(i), vec![b.filters, 1, b.kernel_size]));
-        out.push((conv_bias_name(i), vec![b.filters]));
-    }
-    for part in BN_PARTS {
-        out.push((format!("bn1.{part}"), vec![k * f]));
-    }
-    for i in 0..c.blocks {
-        for gc in ["gc1", "gc2"] {
-            out.push((format!("gcbs.{i}.{gc}.weight"), vec![f, f]));
-            out.push((format!("gcbs.{i}.{gc}.att"), vec![k, k]));
-            out.push((format!("gcbs.{i}.{gc}.bias"), vec![f]));
-        }
-        for bn in ["bn1", "bn2"] {
-            for part in BN_PARTS {
-                out.push((format!("gcbs.{i}.{bn}.{part}"), vec![k * f]));
-            }
-        }
-    }
-    out.push(("final.weight".into(), vec![t, f]));
-    out.push(("final.bias".into(), vec![t]));
-    out
-}
-
-/// Names of the BatchNorm layers (for `num_batches_tracked`).
-pub fn batchnorm_names(c: &ModelConfig) -> Vec<String> {
-    let mut v = vec!["bn1".to_string()];
-    for i in 0..c.blocks {
-        v.push(format!("gcbs.{i}.bn1"));
-        v.push(format!("gcbs.{i}.bn2"));
-    }
-    v
-}
-
-fn shape_of(st: &SafeTensors, name: &str) -> Result<Vec<usize>, WeightError> {
-    st.tensor(name).map(|t| t.shape().to_vec()).map_err(|_| WeightError::Missing(name.to_string()))
+    tensor_specs(c).into_iter().map(|s| (s.name, s.shape)).collect()
 }
 
 fn meta_usize(meta: &BTreeMap<String, String>, key: &str) -> Result<Option<usize>, WeightError> {
@@ -174,18 +75,46 @@ fn meta_usize(meta: &BTreeMap<String, String>, key: &str) -> Result<Option<usize
     }
 }
 
-/// Work out the config from `__metadata__` and the tensor shapes.
-fn infer_config(st: &SafeTensors, meta: &BTreeMap<String, String>) -> Result<ModelConfig, WeightError> {
-    let names: Vec<String> = st.names().into_iter().map(str::to_string).collect();
-    let bank_count = (0..).take_while(|i| names.contains(&conv_weight_name(*i))).count();
-    if bank_count == 0 {
-        return Err(WeightError::Missing(conv_weight_name(0)));
+/// What a file holds under one of the tree's names, before the config (and so the expected
+/// shape) is known.
+struct Found {
+    name: String,
+    shape: Option<Vec<usize>>,
+}
+
+impl Found {
+    fn shape(&self) -> Result<&[usize], WeightError> {
+        self.shape.as_deref().ok_or_else(|| WeightError::Missing(self.name.clone()))
     }
+}
+
+/// Work out the config from `__metadata__` and the tensor shapes. The tensors are looked up by
+/// the tree's own walks ([`tree`]), run before any shape is known: the names do not depend on
+/// the sizes, so the walks get zero sizes and the shapes they would expect are ignored.
+fn infer_config(st: &SafeTensors, meta: &BTreeMap<String, String>) -> Result<ModelConfig, WeightError> {
+    let mut find = |spec: TensorSpec, _: &()| {
+        let shape = st.tensor(&spec.name).ok().map(|t| t.shape().to_vec());
+        Ok::<_, WeightError>(Found { name: spec.name, shape })
+    };
+    let unknown_bank = TimBank { observed_frames: 0, filters: 0, kernel_size: 0 };
+    // As many banks and blocks as the file has, in order: each counted by its first tensor.
+    let mut found_banks = Vec::new();
+    loop {
+        let bank = ConvBank::default().try_map(&tree::tim_bank(found_banks.len()), &unknown_bank, &mut find)?;
+        if bank.weight.shape.is_none() {
+            if found_banks.is_empty() {
+                return Err(WeightError::Missing(bank.weight.name));
+            }
+            break;
+        }
+        found_banks.push(bank);
+    }
+    let bank_count = found_banks.len();
     let mut shapes = Vec::new();
-    for i in 0..bank_count {
-        let s = shape_of(st, &conv_weight_name(i))?;
+    for bank in &found_banks {
+        let s = bank.weight.shape()?;
         if s.len() != 3 || s[1] != 1 {
-            return Err(WeightError::Shape { name: conv_weight_name(i), found: s, expected: vec![0, 1, 0] });
+            return Err(WeightError::Shape { name: bank.weight.name.clone(), found: s.to_vec(), expected: vec![0, 1, 0] });
         }
         shapes.push((s[0], s[2]));
     }
@@ -218,9 +147,10 @@ fn infer_config(st: &SafeTensors, meta: &BTreeMap<String, String>) -> Result<Mod
         .map(|(&(filters, kernel_size), &observed_frames)| TimBank { observed_frames, filters, kernel_size })
         .collect();
     let raw_frames = meta_usize(meta, "tim_raw_frames")?.unwrap_or(10);
-    let final_shape = shape_of(st, "final.weight")?;
+    let (final_weight, _) = tree::final_linear((&(), &()), (0, 0), &mut find)?;
+    let final_shape = final_weight.shape()?.to_vec();
     if final_shape.len() != 2 {
-        return Err(WeightError::Shape { name: "final.weight".into(), found: final_shape, expected: vec![0, 0] });
+        return Err(WeightError::Shape { name: final_weight.name, found: final_shape, expected: vec![0, 0] });
     }
     let seq_len = final_shape[0];
     let max_observed = observed.iter().copied().max().unwrap_or(0).max(raw_frames);
@@ -228,15 +158,19 @@ fn infer_config(st: &SafeTensors, meta: &BTreeMap<String, String>) -> Result<Mod
     let output_n = match meta_usize(meta, "output_n")? {
         Some(o) => o,
         None => seq_len.checked_sub(input_n).filter(|o| *o > 0).ok_or_else(|| WeightError::Shape {
-            name: "final.weight".into(),
+            name: final_weight.name.clone(),
             found: final_shape.clone(),
             expected: vec![input_n + 1, final_shape[1]],
         })?,
     };
-    let att = shape_of(st, "gcbs.0.gc1.att")?;
+    let first_block = GcBlock::default().try_map(&tree::gc_block(0), (0, 0), &mut find)?;
+    let att = &first_block.gc1.att;
     let nodes =
-        *att.first().ok_or_else(|| WeightError::Shape { name: "gcbs.0.gc1.att".into(), found: att.clone(), expected: vec![66, 66] })?;
-    let blocks = (0..).take_while(|i| names.contains(&format!("gcbs.{i}.gc1.weight"))).count();
+        *att.shape()?.first().ok_or_else(|| WeightError::Shape { name: att.name.clone(), found: vec![], expected: vec![66, 66] })?;
+    let mut blocks = 0;
+    while GcBlock::default().try_map(&tree::gc_block(blocks), (0, 0), &mut find)?.gc1.weight.shape.is_some() {
+        blocks += 1;
+    }
     let fps = meta_usize(meta, "fps")?.unwrap_or(25) as u32;
     let name = meta.get("name").cloned().unwrap_or_else(|| format!("tim-{input_n}-{output_n}"));
     // Files without `skeleton` predate CMU models: Human3.6M, or CMU by its 75 nodes.
@@ -290,72 +224,53 @@ impl ModelWeights {
 
     /// Like [`Self::from_bytes`], tolerating extra tensors for which `extra` is true (the
     /// trainer's checkpoints keep optimiser state beside the weights).
+    /// Like [`Self::from_bytes`], tolerating extra tensors for which `extra` is true (the
+    /// trainer's checkpoints keep optimiser state beside the weights).
     pub fn from_bytes_with(bytes: &[u8], extra: &dyn Fn(&str) -> bool) -> Result<Self, WeightError> {
         let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
         let metadata: BTreeMap<String, String> =
             header.metadata().clone().map(|m: HashMap<String, String>| m.into_iter().collect()).unwrap_or_default();
         let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
         let config = infer_config(&st, &metadata)?;
-        let expected = expected_tensors(&config);
-        let known: std::collections::HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
+        let specs = tensor_specs(&config);
+        let known: HashSet<&str> = specs.iter().map(|s| s.name.as_str()).collect();
+        let tracked = format!(".{NUM_BATCHES_TRACKED}");
         for name in st.names() {
-            if !known.contains(name) && !name.ends_with(".num_batches_tracked") && !extra(name) {
+            if !known.contains(name) && !name.ends_with(&tracked) && !extra(name) {
                 return Err(WeightError::Unexpected(name.to_string()));
             }
         }
-        let mut tensors: HashMap<String, Vec<f32>> = HashMap::new();
-        for (name, shape) in &expected {
-            tensors.insert(name.clone(), read_f32(&st, name, shape)?);
-        }
-        let mut take = |n: &str| tensors.remove(n).unwrap_or_default();
-        let bn = |take: &mut dyn FnMut(&str) -> Vec<f32>, p: &str| BatchNorm {
-            weight: take(&format!("{p}.weight")),
-            bias: take(&format!("{p}.bias")),
-            running_mean: take(&format!("{p}.running_mean")),
-            running_var: take(&format!("{p}.running_var")),
-        };
-        let gc = |take: &mut dyn FnMut(&str) -> Vec<f32>, p: &str| GraphConv {
-            weight: take(&format!("{p}.weight")),
-            att: take(&format!("{p}.att")),
-            bias: take(&format!("{p}.bias")),
-        };
-        let tim =
-            (0..config.banks.len()).map(|i| ConvBank { weight: take(&conv_weight_name(i)), bias: take(&conv_bias_name(i)) }).collect();
-        let bn1 = bn(&mut take, "bn1");
-        let blocks = (0..config.blocks)
-            .map(|i| GcBlock {
-                gc1: gc(&mut take, &format!("gcbs.{i}.gc1")),
-                bn1: bn(&mut take, &format!("gcbs.{i}.bn1")),
-                gc2: gc(&mut take, &format!("gcbs.{i}.gc2")),
-                bn2: bn(&mut take, &format!("gcbs.{i}.bn2")),
-            })
-            .collect();
-        let final_weight = take("final.weight");
-        let final_bias = take("final.bias");
-        Ok(ModelWeights { config, tim, bn1, blocks, final_weight, final_bias, metadata })
+        let mut weights = ModelWeights::skeleton(&config).try_map(&mut |spec, _| read_f32(&st, &spec.name, &spec.shape))?;
+        weights.metadata = metadata;
+        Ok(weights)
+    }
+
+    /// Every tensor with its spec, in the canonical order ([`tensor_specs`]). An error if the
+    /// weights disagree with their config: other bank or block counts, or a tensor whose
+    /// length is not its shape's.
+    pub fn tensors(&self) -> Result<Vec<(TensorSpec, &[f32])>, WeightError> {
+        let mut out = Vec::new();
+        self.try_map(&mut |spec, values: &Vec<f32>| {
+            let expected: usize = spec.shape.iter().product();
+            if values.len() != expected {
+                return Err(WeightError::Shape { name: spec.name, found: vec![values.len()], expected: spec.shape });
+            }
+            out.push((spec, values.as_slice()));
+            Ok(())
+        })?;
+        Ok(out)
     }
 
     /// All tensors by reference name, in [`expected_tensors`] order.
+    ///
+    /// # Panics
+    /// If the weights disagree with their config ([`Self::tensors`] says how), which no
+    /// loaded, trained or random `ModelWeights` does: only one assembled inconsistently by hand.
     pub fn named_tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        let mut values: Vec<&[f32]> = Vec::new();
-        for b in &self.tim {
-            values.push(&b.weight);
-            values.push(&b.bias);
+        match self.tensors() {
+            Ok(tensors) => tensors.into_iter().map(|(spec, values)| (spec.name, spec.shape, values)).collect(),
+            Err(e) => panic!("{e}"),
         }
-        fn push_bn<'a>(v: &mut Vec<&'a [f32]>, b: &'a BatchNorm) {
-            v.extend([b.weight.as_slice(), &b.bias, &b.running_mean, &b.running_var]);
-        }
-        push_bn(&mut values, &self.bn1);
-        for blk in &self.blocks {
-            for g in [&blk.gc1, &blk.gc2] {
-                values.extend([g.weight.as_slice(), &g.att, &g.bias]);
-            }
-            push_bn(&mut values, &blk.bn1);
-            push_bn(&mut values, &blk.bn2);
-        }
-        values.push(&self.final_weight);
-        values.push(&self.final_bias);
-        expected_tensors(&self.config).into_iter().zip(values).map(|((n, s), v)| (n, s, v)).collect()
     }
 
     /// Metadata written on export: the config, so the file alone describes the model.
@@ -393,9 +308,10 @@ impl ModelWeights {
         extra: &[(String, Vec<usize>, &[f32])],
         extra_metadata: BTreeMap<String, String>,
     ) -> Result<Vec<u8>, WeightError> {
-        let tensors = self.named_tensors();
+        let tensors = self.tensors()?;
         let float_bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
             .into_iter()
+            .map(|(spec, v)| (spec.name, spec.shape, v))
             .chain(extra.iter().map(|(n, s, v)| (n.clone(), s.clone(), *v)))
             .map(|(n, s, v)| (n, s, bytemuck::cast_slice::<f32, u8>(v).to_vec()))
             .collect();
@@ -404,9 +320,9 @@ impl ModelWeights {
         for (n, s, b) in &float_bytes {
             views.push((n.clone(), TensorView::new(Dtype::F32, s.clone(), b).map_err(|e| WeightError::Format(e.to_string()))?));
         }
-        for bn in batchnorm_names(&self.config) {
+        for bn in batchnorm_layers(&self.config) {
             views.push((
-                format!("{bn}.num_batches_tracked"),
+                format!("{bn}.{NUM_BATCHES_TRACKED}"),
                 TensorView::new(Dtype::I64, vec![], &tracked).map_err(|e| WeightError::Format(e.to_string()))?,
             ));
         }

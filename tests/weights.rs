@@ -193,3 +193,77 @@ fn shipped_weights_carry_their_card_and_beat_zero_velocity() {
         }
     }
 }
+
+/// A safetensors file's header (tensor entries and `__metadata__`) and its data section.
+fn split_file(bytes: &[u8]) -> (serde_json::Map<String, serde_json::Value>, &[u8]) {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    (header.as_object().unwrap().clone(), &bytes[8 + n..])
+}
+
+/// The parameter tree writes the shipped files back as they are: every tensor's name, dtype,
+/// shape and offset, and the whole data section, to the byte; the metadata as read, plus the
+/// two keys the export has written since these files were made (the skeleton and the TIM
+/// layout, both from the config). safetensors writes `__metadata__` in hash order, so the
+/// header's bytes are compared as JSON.
+#[test]
+fn shipped_weights_write_back_to_the_same_tensors_and_metadata() {
+    use posecast::weights::{batchnorm_layers, NUM_BATCHES_TRACKED};
+
+    for name in ["tim-h36m-10-25", "tim-h36m-10-10"] {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("weights/{name}.safetensors"));
+        let original = std::fs::read(&path).unwrap();
+        let w = ModelWeights::from_bytes(&original).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&original).unwrap();
+        let tracked = st.tensor(&format!("{}.{NUM_BATCHES_TRACKED}", batchnorm_layers(&w.config)[0])).unwrap();
+        let tracked = i64::from_le_bytes(tracked.data().try_into().unwrap());
+        assert!(tracked > 0, "{name}");
+        let written = w.to_safetensors(tracked).unwrap();
+
+        let (mut header, data) = split_file(&original);
+        let (mut header_back, data_back) = split_file(&written);
+        assert!(data == data_back, "{name}: the data sections differ");
+        let meta = header.remove("__metadata__").unwrap();
+        let mut meta_back = header_back.remove("__metadata__").unwrap();
+        assert_eq!(header, header_back, "{name}: tensor entries");
+        assert_eq!(header.len(), 209, "{name}");
+        let added = meta_back.as_object_mut().unwrap();
+        assert_eq!(added.remove("skeleton"), Some("h36m".into()), "{name}");
+        assert_eq!(added.remove("tim_layout"), Some("5-10".into()), "{name}");
+        assert_eq!(meta, meta_back, "{name}: metadata");
+        // And the written file loads into the same model.
+        let again = ModelWeights::from_bytes(&written).unwrap();
+        assert_eq!(again.config, w.config, "{name}");
+        assert_eq!(again.named_tensors(), w.named_tensors(), "{name}");
+    }
+}
+
+/// The tree's names are the authors' `state_dict` names: the reference model file, saved from
+/// `model.state_dict()` by their code, holds exactly the tensors our export writes, with the
+/// same shapes, and loads.
+#[test]
+fn tensor_names_are_the_reference_state_dict() {
+    let Some(sh) = common::shared() else { return };
+    for (file, output_n) in [("model_seed1_in10_out25", 25), ("model_seed2_in10_out10", 10)] {
+        let bytes = std::fs::read(sh.join(format!("testvectors/{file}.safetensors"))).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let mut reference: Vec<(String, Vec<usize>)> = st.tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec())).collect();
+        reference.sort();
+        let w = ModelWeights::from_bytes(&bytes).unwrap();
+        assert_eq!(w.config, ModelConfig { name: w.config.name.clone(), ..ModelConfig::paper(10, output_n) });
+        let ours_file = w.to_safetensors(0).unwrap();
+        let ours_st = safetensors::SafeTensors::deserialize(&ours_file).unwrap();
+        let mut ours: Vec<(String, Vec<usize>)> = ours_st.tensors().into_iter().map(|(n, t)| (n, t.shape().to_vec())).collect();
+        ours.sort();
+        assert_eq!(ours, reference, "{file}");
+        // The weights alone (no num_batches_tracked) are the tree's specs, in its order.
+        let specs = expected_tensors(&w.config);
+        let mut weights_only: Vec<_> = reference.into_iter().filter(|(n, _)| !n.ends_with(".num_batches_tracked")).collect();
+        let mut sorted_specs = specs.clone();
+        sorted_specs.sort();
+        weights_only.sort();
+        assert_eq!(sorted_specs, weights_only, "{file}");
+        let exported: Vec<(String, Vec<usize>)> = w.named_tensors().into_iter().map(|(n, s, _)| (n, s)).collect();
+        assert_eq!(exported, specs, "{file}");
+    }
+}

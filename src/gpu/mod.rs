@@ -32,6 +32,7 @@ use uniforms::{Epilogue, FinalParams, MatmulParams, PassUniforms, Slot, TimParam
 
 use crate::backend::{Backend, BackendError};
 use crate::config::ModelConfig;
+use crate::weights::tree::input_norm;
 use crate::weights::ModelWeights;
 
 /// The largest batch one pass takes unless `GpuOptions::max_batch_per_pass` or the adapter's
@@ -71,8 +72,9 @@ struct LayerBuffers {
 struct Weights {
     feats: Buffer,
     taps: Buffer,
-    bn0_scale: Buffer,
-    bn0_shift: Buffer,
+    /// The first BatchNorm, folded.
+    bn1_scale: Buffer,
+    bn1_shift: Buffer,
     layers: Vec<LayerBuffers>,
     final_weight: Buffer,
     final_bias: Buffer,
@@ -306,7 +308,7 @@ impl GpuBackend {
             device,
             &kern.tim_layout,
             "tim",
-            &[&input, &w.feats, &w.taps, &w.bn0_scale, &w.bn0_shift, &h],
+            &[&input, &w.feats, &w.taps, &w.bn1_scale, &w.bn1_shift, &h],
             params(Slot::Tim),
         );
         let layer_bgs = w
@@ -540,20 +542,17 @@ fn upload_weights(ctx: &GpuContext, w: &ModelWeights) -> Result<Weights, Backend
         }
     }
     debug_assert_eq!(feats.len(), c.features());
-    let (bn0_scale, bn0_shift) = w.bn1.folded_affine(c.bn_eps, None);
-    let mut layers = Vec::with_capacity(2 * c.blocks);
-    for (bi, b) in w.blocks.iter().enumerate() {
-        for (gi, (gc, bn)) in [(&b.gc1, &b.bn1), (&b.gc2, &b.bn2)].into_iter().enumerate() {
-            let (scale, shift) = bn.folded_affine(c.bn_eps, Some(&gc.bias));
-            let name = format!("gcbs.{bi}.gc{}", gi + 1);
-            layers.push(LayerBuffers {
-                weight: floats(&format!("{name}.weight"), &gc.weight),
-                att: floats(&format!("{name}.att"), &gc.att),
-                scale: floats(&format!("{name}.scale"), &scale),
-                shift: floats(&format!("{name}.shift"), &shift),
-            });
-        }
-    }
+    let folded = w.folded();
+    let layers = folded
+        .layers
+        .iter()
+        .map(|l| LayerBuffers {
+            weight: floats(&format!("{}.weight", l.name), l.weight),
+            att: floats(&format!("{}.att", l.name), l.att),
+            scale: floats(&format!("{}.scale", l.name), &l.affine.scale),
+            shift: floats(&format!("{}.shift", l.name), &l.affine.shift),
+        })
+        .collect();
     // 256 is the largest alignment WebGPU allows an adapter to ask for.
     let params_stride = (ctx.limits.min_uniform_buffer_offset_alignment as u64).max(PARAMS_BYTES).max(256);
     let params = device.create_buffer(&wgpu::BufferDescriptor {
@@ -565,8 +564,8 @@ fn upload_weights(ctx: &GpuContext, w: &ModelWeights) -> Result<Weights, Backend
     Ok(Weights {
         feats: storage("tim.feats", bytemuck::cast_slice(&feats)),
         taps: floats("tim.taps", &taps),
-        bn0_scale: floats("bn1.scale", &bn0_scale),
-        bn0_shift: floats("bn1.shift", &bn0_shift),
+        bn1_scale: floats(&format!("{}.scale", input_norm()), &folded.bn1.scale),
+        bn1_shift: floats(&format!("{}.shift", input_norm()), &folded.bn1.shift),
         layers,
         final_weight: floats("final.weight", &w.final_weight),
         final_bias: floats("final.bias", &w.final_bias),

@@ -177,7 +177,7 @@ impl TimGcn {
             conv_weight.push(vars.var(idx.conv_w(i), &[bank.filters, bank.kernel_size])?);
             conv_bias.push(vars.var(idx.conv_b(i), &[bank.filters, 1])?);
         }
-        let bn1 = Norm::new(&mut vars, (idx.bn0_w(), idx.bn0_b()), &w.bn1, k, f)?;
+        let bn1 = Norm::new(&mut vars, (idx.bn1_w(), idx.bn1_b()), &w.bn1, k, f)?;
         let mut blocks = Vec::new();
         for (i, b) in w.blocks.iter().enumerate() {
             let (l1, l2) = (2 * i, 2 * i + 1);

@@ -61,7 +61,8 @@ pub struct NativeModel {
     threads: usize,
     // Activations of the last training forward.
     tim_in: Vec<f32>,
-    bn0: LayerCache,
+    /// The first BatchNorm (`bn1`, over the TIM).
+    bn1: LayerCache,
     layers: Vec<LayerCache>,
     h_final: Vec<f32>,
     spare: Spare,
@@ -206,7 +207,7 @@ impl NativeModel {
             running,
             threads: rayon::current_num_threads(),
             tim_in: Vec::new(),
-            bn0: LayerCache::default(),
+            bn1: LayerCache::default(),
             layers: (0..2 * w.config.blocks).map(|_| LayerCache::default()).collect(),
             h_final: Vec::new(),
             spare: Spare::default(),
@@ -227,7 +228,7 @@ impl NativeModel {
         ModelWeights {
             config: c.clone(),
             tim: (0..c.banks.len()).map(|b| ConvBank { weight: p[i.conv_w(b)].clone(), bias: p[i.conv_b(b)].clone() }).collect(),
-            bn1: bn((i.bn0_w(), i.bn0_b()), &self.running[0]),
+            bn1: bn((i.bn1_w(), i.bn1_b()), &self.running[0]),
             blocks: (0..c.blocks)
                 .map(|b| GcBlock {
                     gc1: gc(2 * b),
@@ -279,13 +280,13 @@ impl NativeModel {
                 }
             }
         });
-        let (gw, gb) = (&self.params[self.idx.bn0_w()], &self.params[self.idx.bn0_b()]);
-        let (mean, var) = bn_tanh_train(&mut self.tim_in, None, gw, gb, eps, (k, batch, f), &mut self.bn0.xhat, &mut self.bn0.invstd, None);
+        let (gw, gb) = (&self.params[self.idx.bn1_w()], &self.params[self.idx.bn1_b()]);
+        let (mean, var) = bn_tanh_train(&mut self.tim_in, None, gw, gb, eps, (k, batch, f), &mut self.bn1.xhat, &mut self.bn1.invstd, None);
         self.update_running(0, &mean, &var, batch);
         // tim_in now holds the activation; last step's activation buffer becomes next step's tim_in.
-        std::mem::swap(&mut self.tim_in, &mut self.bn0.act);
+        std::mem::swap(&mut self.tim_in, &mut self.bn1.act);
 
-        let mut cur = self.spare.copy_of(&self.bn0.act);
+        let mut cur = self.spare.copy_of(&self.bn1.act);
         assert_eq!(masks.len(), 2 * c.blocks, "one dropout mask per block layer");
         for (l, mask) in masks.iter().enumerate() {
             let mut cache = std::mem::take(&mut self.layers[l]);
@@ -377,7 +378,7 @@ impl NativeModel {
         }
 
         // First BatchNorm + tanh, then the TIM.
-        let (gw, gb) = (self.idx.bn0_w(), self.idx.bn0_b());
+        let (gw, gb) = (self.idx.bn1_w(), self.idx.bn1_b());
         let mut dgamma = vec![0f32; k * f];
         let mut dbeta = vec![0f32; k * f];
         let mut du = spare.take(rows * f);
@@ -385,9 +386,9 @@ impl NativeModel {
             &mut du,
             &dh,
             None,
-            &self.bn0.act,
-            &self.bn0.xhat,
-            &self.bn0.invstd,
+            &self.bn1.act,
+            &self.bn1.xhat,
+            &self.bn1.invstd,
             &self.params[gw],
             &mut dgamma,
             &mut dbeta,
