@@ -446,13 +446,18 @@ pub fn validation_error(weights: &ModelWeights, ds: &Dataset) -> Result<f64> {
     Ok(sum / (ds.len() * (k / 3) * t) as f64)
 }
 
+/// The checkpoint tensor of Adam's moment `kind` (`m`, `v`) of parameter `i`: `optim.m.3`.
+fn moment_name(kind: &str, i: usize) -> String {
+    format!("optim.{kind}.{i}")
+}
+
 fn save_checkpoint(path: &Path, engine: &Engine, state: &TrainState) -> Result<()> {
     let weights = engine.export()?;
     let (m, v, step) = engine.optimizer_state()?;
     let mut extra: Vec<(String, Vec<usize>, &[f32])> = Vec::new();
     for (i, (mi, vi)) in m.iter().zip(&v).enumerate() {
-        extra.push((format!("optim.m.{i}"), vec![mi.len()], mi));
-        extra.push((format!("optim.v.{i}"), vec![vi.len()], vi));
+        extra.push((moment_name("m", i), vec![mi.len()], mi));
+        extra.push((moment_name("v", i), vec![vi.len()], vi));
     }
     let mut meta = BTreeMap::new();
     meta.insert("train_state".to_string(), serde_json::to_string(state)?);
@@ -462,24 +467,42 @@ fn save_checkpoint(path: &Path, engine: &Engine, state: &TrainState) -> Result<(
     Ok(())
 }
 
-/// A checkpoint's weights, Adam moments and step, and the run's state.
-pub fn load_checkpoint(path: &Path) -> Result<(ModelWeights, Params, Params, u64, TrainState)> {
+/// What a checkpoint holds: the weights, Adam's state and where the run stands.
+#[derive(Debug)]
+pub struct Checkpoint {
+    pub weights: ModelWeights,
+    /// Adam's first and second moments, in [`params::ParamIndex`] order (`optim.m.{i}`, `optim.v.{i}`).
+    pub adam_m: Params,
+    pub adam_v: Params,
+    /// Adam's step count (`__metadata__["optim_step"]`; the run's step in older checkpoints).
+    pub adam_step: u64,
+    pub state: TrainState,
+}
+
+/// Read a checkpoint written by [`save_checkpoint`]. The file holds one Adam moment of each
+/// kind per trainable parameter; any other count is an error.
+pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
     let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
     let weights = ModelWeights::from_bytes_with(&bytes, &|n| n.starts_with("optim."))
         .with_context(|| format!("loading checkpoint {}", path.display()))?;
     let state: TrainState = serde_json::from_str(
         weights.metadata.get("train_state").context("checkpoint has no train_state metadata: not a training checkpoint")?,
     )?;
-    let step = weights.metadata.get("optim_step").and_then(|s| s.parse().ok()).unwrap_or(state.step);
+    let adam_step = weights.metadata.get("optim_step").and_then(|s| s.parse().ok()).unwrap_or(state.step);
     let st = safetensors::SafeTensors::deserialize(&bytes)?;
-    let count = (0..).take_while(|i| st.tensor(&format!("optim.m.{i}")).is_ok()).count();
-    let read = |name: String| -> Result<Vec<f32>> {
-        let t = st.tensor(&name).with_context(|| format!("checkpoint lacks {name}"))?;
-        Ok(t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+    let parameters = params::ParamIndex::new(&weights.config).len();
+    let moments = |kind: &str| -> Result<Params> {
+        let count = (0..).take_while(|&i| st.tensor(&moment_name(kind, i)).is_ok()).count();
+        if count != parameters {
+            bail!("checkpoint {} holds {count} Adam moments optim.{kind}.*, the model has {parameters} parameters", path.display());
+        }
+        let read = |name: String| -> Result<Vec<f32>> {
+            let t = st.tensor(&name).with_context(|| format!("checkpoint lacks {name}"))?;
+            Ok(t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+        };
+        (0..count).map(|i| read(moment_name(kind, i))).collect()
     };
-    let m = (0..count).map(|i| read(format!("optim.m.{i}"))).collect::<Result<Params>>()?;
-    let v = (0..count).map(|i| read(format!("optim.v.{i}"))).collect::<Result<Params>>()?;
-    Ok((weights, m, v, step, state))
+    Ok(Checkpoint { adam_m: moments("m")?, adam_v: moments("v")?, adam_step, state, weights })
 }
 
 fn csv_header(frames: &[(u32, usize)], actions: &[&str]) -> String {
@@ -518,24 +541,37 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
 
     let (mut engine, mut state) = match &opts.resume {
         Some(ckpt) => {
-            let (w, m, v, step, s) = load_checkpoint(ckpt)?;
-            if w.config.input_n != opts.input_n || w.config.output_n != opts.output_n {
-                bail!("checkpoint is {} -> {}, asked for {} -> {}", w.config.input_n, w.config.output_n, opts.input_n, opts.output_n);
+            let Checkpoint { weights, adam_m, adam_v, adam_step, state } = load_checkpoint(ckpt)?;
+            let c = &weights.config;
+            if c.input_n != opts.input_n || c.output_n != opts.output_n {
+                bail!("checkpoint is {} -> {}, asked for {} -> {}", c.input_n, c.output_n, opts.input_n, opts.output_n);
             }
-            if w.config.banks != config.banks || w.config.skeleton != config.skeleton {
+            if c.banks != config.banks || c.skeleton != config.skeleton {
                 bail!(
                     "checkpoint is a {} model with TIM {:?}; this run asks for {} with TIM {}",
-                    w.config.skeleton.dataset,
-                    w.config.tim_layout().map(|l| l.name()),
+                    c.skeleton.dataset,
+                    c.tim_layout().map(|l| l.name()),
                     config.skeleton.dataset,
                     opts.tim.name()
                 );
             }
-            if s.batch != opts.batch || s.seed != opts.seed {
-                tracing::warn!("resuming with batch {} seed {} (checkpoint: batch {} seed {})", opts.batch, opts.seed, s.batch, s.seed);
+            if state.batch != opts.batch || state.seed != opts.seed {
+                tracing::warn!(
+                    "resuming with batch {} seed {} (checkpoint: batch {} seed {})",
+                    opts.batch,
+                    opts.seed,
+                    state.batch,
+                    state.seed
+                );
             }
-            tracing::info!(epoch = s.epoch + 1, position = s.position, samples = s.samples_seen, "resumed from {}", ckpt.display());
-            (Engine::new(opts.engine, &w, Some(m), Some(v), step)?, s)
+            tracing::info!(
+                epoch = state.epoch + 1,
+                position = state.position,
+                samples = state.samples_seen,
+                "resumed from {}",
+                ckpt.display()
+            );
+            (Engine::new(opts.engine, &weights, Some(adam_m), Some(adam_v), adam_step)?, state)
         }
         None => {
             let w = model::init_weights(&config, opts.seed);
