@@ -67,28 +67,35 @@ pub const DUPLICATED_FROM: [usize; 6] = [13, 19, 22, 13, 27, 30];
 /// Joints that do not move once global motion is removed.
 pub const FIXED_JOINTS: [usize; 4] = [0, 1, 6, 11];
 
-/// The 22 joints whose coordinates the model predicts, in order.
-pub const PREDICTED_JOINTS: [usize; 22] = {
-    let mut out = [0usize; 22];
+/// The joints of a `joints`-joint skeleton that are not in `ignored`, in order: the joints
+/// whose coordinates the model predicts. `N` must be their count (checked when the constant
+/// is evaluated, at compile time).
+const fn predicted_joints<const N: usize>(joints: usize, ignored: &[usize]) -> [usize; N] {
+    let mut out = [0usize; N];
     let mut n = 0;
     let mut j = 0;
-    while j < JOINTS {
-        let mut ignored = false;
+    while j < joints {
+        let mut is_ignored = false;
         let mut i = 0;
-        while i < IGNORED_JOINTS.len() {
-            if IGNORED_JOINTS[i] == j {
-                ignored = true;
+        while i < ignored.len() {
+            if ignored[i] == j {
+                is_ignored = true;
             }
             i += 1;
         }
-        if !ignored {
+        if !is_ignored {
+            assert!(n < N, "more predicted joints than the table holds");
             out[n] = j;
             n += 1;
         }
         j += 1;
     }
+    assert!(n == N, "fewer predicted joints than the table holds");
     out
-};
+}
+
+/// The 22 joints whose coordinates the model predicts, in order.
+pub const PREDICTED_JOINTS: [usize; 22] = predicted_joints(JOINTS, &IGNORED_JOINTS);
 
 /// Coordinates per full pose (32 joints x xyz) and per model pose (22 joints x xyz).
 pub const FULL_DIM: usize = JOINTS * 3;
@@ -226,27 +233,7 @@ pub const CMU_IGNORED_JOINTS: [usize; 13] = [0, 1, 2, 7, 8, 13, 16, 20, 24, 27, 
 pub const CMU_DUPLICATES: [(usize, usize); 7] = [(16, 15), (20, 15), (29, 15), (24, 23), (27, 23), (33, 32), (36, 32)];
 
 /// The 25 CMU joints the model predicts, in order.
-pub const CMU_PREDICTED_JOINTS: [usize; 25] = {
-    let mut out = [0usize; 25];
-    let mut n = 0;
-    let mut j = 0;
-    while j < CMU_JOINTS {
-        let mut ignored = false;
-        let mut i = 0;
-        while i < CMU_IGNORED_JOINTS.len() {
-            if CMU_IGNORED_JOINTS[i] == j {
-                ignored = true;
-            }
-            i += 1;
-        }
-        if !ignored {
-            out[n] = j;
-            n += 1;
-        }
-        j += 1;
-    }
-    out
-};
+pub const CMU_PREDICTED_JOINTS: [usize; 25] = predicted_joints(CMU_JOINTS, &CMU_IGNORED_JOINTS);
 
 /// CMU-Mocap: 38 joints, 117 values a line, 25 predicted joints (75 graph nodes).
 pub static CMU: Skeleton = Skeleton {
@@ -269,6 +256,8 @@ mod tests {
         assert_eq!((H36M.joints(), H36M.expmap_values(), H36M.model_dim(), H36M.full_dim()), (32, 99, 66, 96));
         assert_eq!((CMU.joints(), CMU.expmap_values(), CMU.model_dim(), CMU.full_dim()), (38, 117, 75, 114));
         assert_eq!(CMU_PREDICTED_JOINTS[..4], [3, 4, 5, 6]);
+        assert_eq!(PREDICTED_JOINTS[..6], [2, 3, 4, 5, 7, 8]);
+        assert_eq!(predicted_joints::<3>(5, &[0, 3]), [1, 2, 4]);
         for s in [&H36M, &CMU] {
             assert_eq!(s.offset.len(), s.joints());
             assert!(s.parent.iter().enumerate().all(|(j, &p)| p < j as i32), "{}: parents come first", s.name);
