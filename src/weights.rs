@@ -4,6 +4,10 @@
 //! Loading infers and validates the [`ModelConfig`] (from `__metadata__` where present, from
 //! the tensor shapes otherwise) and checks every tensor: present, float32, the right shape,
 //! finite. Any problem is a [`WeightError`] naming the tensor, never a panic.
+//!
+//! The names, shapes and order of the tensors are defined once, by the parameter tree in
+//! [`tree`]; this file only reads and writes it. [`fold`] turns it into the eval-mode model the
+//! inference backends run.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
