@@ -49,7 +49,7 @@ pub enum ApiError {
     TooManyConnections { max: usize },
     #[error("too many open streaming sessions (at most {max}, --max-sessions); retry after a moment")]
     TooManySessions { max: usize },
-    #[error("GET /v1/stream is a WebSocket endpoint: send the upgrade headers (Connection: Upgrade, Upgrade: websocket, Sec-WebSocket-Version: 13, Sec-WebSocket-Key); {0}")]
+    #[error("this is a WebSocket endpoint (GET /v1/stream, GET /v1/stream/watch/{{session}}): send the upgrade headers (Connection: Upgrade, Upgrade: websocket, Sec-WebSocket-Version: 13, Sec-WebSocket-Key); {0}")]
     UpgradeRequired(String),
     #[error("the server is shutting down")]
     ShuttingDown,
