@@ -3,31 +3,26 @@
 # Protocol endpoints) against `posecast serve` on 127.0.0.1 (what .ci/run runs):
 #   tests/interop/triton_client.sh
 # Installs `tritonclient[http]` from PyPI into .venv-triton/ (gitignored) when missing, builds
-# the server (release, no trainer) and serves the shipped weights on the CPU. Prints SKIPPED and
+# the server (release, no trainer) and serves the shipped weights on the CPU (the venv through
+# tests/lib.sh's python_venv_with). Prints SKIPPED and
 # exits 0 only when PyPI cannot be reached to install the client.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+LIB_TAG="[triton_client.sh]"
+source tests/lib.sh
 VENV="${POSECAST_TRITON_VENV:-.venv-triton}"
 PORT="${POSECAST_TRITON_PORT:-18450}"
 SHARED="${POSECAST_SHARED:-../shared}"
 started_at=$(date +%s)
-say() { echo "[triton_client.sh] $*" >&2; }
+say() { lib_say "$*"; }
 [ -d "$SHARED/testvectors" ] || { say "FAILED: $SHARED/testvectors not found (set POSECAST_SHARED)"; exit 1; }
 
-if ! command -v python3 >/dev/null 2>&1 || ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then
-  say "installing python3 and python3-venv"
-  sudo_cmd=""; [ "$(id -u)" -eq 0 ] || sudo_cmd=sudo
-  $sudo_cmd apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq python3 python3-venv >/dev/null
-fi
 if ! "$VENV/bin/python" -c 'import tritonclient.http, numpy' >/dev/null 2>&1; then
-  if ! python3 -c 'import urllib.request; urllib.request.urlopen("https://pypi.org/simple/pip/", timeout=10)' >/dev/null 2>&1; then
-    echo "SKIPPED: tests/interop/triton_client.sh: PyPI (https://pypi.org) cannot be reached to install tritonclient[http]"
+  mkdir -p target
+  if ! python_venv_with "$VENV" target/triton-pip.log 'tritonclient[http]' numpy; then
+    echo "SKIPPED: tests/interop/triton_client.sh: PyPI cannot be reached to install tritonclient[http] ($(tail -n1 target/triton-pip.log))"
     exit 0
   fi
-  say "installing tritonclient[http] into $VENV"
-  python3 -m venv "$VENV"
-  "$VENV/bin/pip" install -q 'tritonclient[http]' numpy
 fi
 
 say "building the server: cargo build --release --no-default-features --bin posecast"
