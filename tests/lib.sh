@@ -4,6 +4,7 @@
 # from the repository root.
 #
 #   python_venv_with VENV LOG SPEC...   a venv with pip's SPECs in it
+#   websockets_venv VENV LOG            python_venv_with the pinned `websockets`, reused when there
 #   serve_posecast LOG [FLAG...]        `posecast serve` on 127.0.0.1:0, ready; sets ADDR
 #
 # Policy, as in every script here: a tool that cannot be installed because its registry
@@ -36,6 +37,16 @@ python_venv_with() {
     cat "$log" >&2
     exit 1
   fi
+}
+
+# The `websockets` of examples/stream_client.py and tests/browser/drive.py, pinned, in VENV:
+# kept when VENV already has that version, else python_venv_with (returns 1 when PyPI cannot be
+# reached, LOG saying why).
+WEBSOCKETS_VERSION="15.0.1"
+websockets_venv() {
+  local venv=$1 log=$2
+  "$venv/bin/python" -c "import websockets, sys; sys.exit(websockets.__version__ != '$WEBSOCKETS_VERSION')" >/dev/null 2>&1 && return 0
+  python_venv_with "$venv" "$log" "websockets==$WEBSOCKETS_VERSION"
 }
 
 # Build target/debug/posecast, then serve the shipped weights on the CPU on a free loopback

@@ -464,6 +464,21 @@ impl Gate {
     }
 }
 
+/// Close the gate, send the due frame `frame` at `t_ms`, and wait (up to 5 s) until its forward
+/// reaches the gate. Returns the gate's count from before, for the caller to check.
+async fn hold_at_gate(gate: &Gate, ws: &mut Ws, t_ms: f64, frame: &[f64]) -> usize {
+    gate.set(true);
+    let entered = gate.entered.load(Ordering::SeqCst);
+    send(ws, &frame_msg(t_ms, frame)).await;
+    for _ in 0..500 {
+        if gate.entered.load(Ordering::SeqCst) > entered {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    entered
+}
+
 struct Gated {
     inner: CpuBackend,
     gate: Arc<Gate>,
@@ -497,15 +512,7 @@ async fn shutdown_sends_the_forecasts_in_flight_then_close_frames() {
         send(&mut a, &frame_msg(k as f64 * 40.0, f)).await;
     }
     // The 10th frame's forward is held at the gate while the server is told to stop.
-    gate.set(true);
-    let entered = gate.entered.load(Ordering::SeqCst);
-    send(&mut a, &frame_msg(360.0, &frames[9])).await;
-    for _ in 0..500 {
-        if gate.entered.load(Ordering::SeqCst) > entered {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    let entered = hold_at_gate(&gate, &mut a, 360.0, &frames[9]).await;
     assert!(gate.entered.load(Ordering::SeqCst) > entered, "the forward never started");
     s.request_stop();
     tokio::time::sleep(Duration::from_millis(200)).await;
@@ -529,15 +536,7 @@ async fn a_session_has_one_forecast_in_flight_and_only_its_newest_due_frame_wait
         send(&mut ws, &frame_msg(k as f64 * 40.0, f)).await;
     }
     // The first due frame's forward is held at the gate...
-    gate.set(true);
-    let entered = gate.entered.load(Ordering::SeqCst);
-    send(&mut ws, &frame_msg(360.0, &frames[9])).await;
-    for _ in 0..500 {
-        if gate.entered.load(Ordering::SeqCst) > entered {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    let entered = hold_at_gate(&gate, &mut ws, 360.0, &frames[9]).await;
     assert_eq!(gate.entered.load(Ordering::SeqCst), entered + 1, "the first due frame's forward never started");
     // ...while 20 more frames fall due: none may reach the batcher, each replaces the one waiting.
     for (k, f) in frames.iter().enumerate().skip(10) {

@@ -250,12 +250,15 @@ function gotForecast() {
   $("forecasts").textContent = String(state.forecasts);
 }
 
+// The WebSocket URL of `path` on this server.
+const wsUrl = (path) => `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${path}`;
+
 // A stream session: config first, then frames; every answer with a forecast goes to `onForecast`.
 // Resolves once the server has taken the config (its `ready`); a refused config rejects, so that
 // no frame is sent to a session without one.
 function openStream(config, onForecast) {
   return new Promise((resolve, reject) => {
-    const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/v1/stream`;
+    const url = wsUrl("/v1/stream");
     const ws = new WebSocket(url);
     let ready = false;
     ws.onopen = () => ws.send(JSON.stringify(config));
@@ -544,7 +547,7 @@ async function fillSessions() {
 
 function watchSession(session) {
   closeStream();
-  const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/v1/stream/watch/${encodeURIComponent(session)}`;
+  const url = wsUrl(`/v1/stream/watch/${encodeURIComponent(session)}`);
   const ws = new WebSocket(url);
   state.ws = ws;
   state.mode = "live";

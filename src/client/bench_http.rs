@@ -16,7 +16,7 @@ use axum::http::StatusCode;
 use serde::Serialize;
 
 use super::http::{Connection, HttpUrl};
-use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, percentile, ready_model};
+use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, metrics_text, percentile, ready_model};
 
 pub struct BenchOptions {
     /// The server's base URL; requests go to `/predict`, `/readyz`, `/v1/models`, `/metrics`.
@@ -146,11 +146,7 @@ struct Snapshot {
 }
 
 async fn snapshot(conn: &mut Connection, headers: &[(&str, &str)]) -> Option<Snapshot> {
-    let r = conn.get("/metrics", headers).await.ok()?;
-    if r.status != StatusCode::OK {
-        return None;
-    }
-    let t = r.text();
+    let t = metrics_text(conn, headers).await?;
     Some(Snapshot {
         forward_sum: metric_sum(&t, "posecast_forward_duration_seconds_sum"),
         forward_count: metric_sum(&t, "posecast_forward_duration_seconds_count"),

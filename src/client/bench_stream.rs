@@ -13,14 +13,14 @@ use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use axum::http::{HeaderValue, StatusCode};
+use axum::http::HeaderValue;
 use futures_util::{SinkExt, StreamExt};
 use serde::Serialize;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::Message;
 
 use super::http::{Connection, HttpUrl};
-use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, percentile, ready_model};
+use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, metrics_text, percentile, ready_model};
 
 pub struct StreamBenchOptions {
     /// `ws://127.0.0.1:PORT/v1/stream`.
@@ -257,11 +257,7 @@ struct Snapshot {
 
 async fn snapshot(base: &HttpUrl, headers: &[(&str, &str)]) -> Option<Snapshot> {
     let mut c = Connection::open(base).await.ok()?;
-    let r = c.get("/metrics", headers).await.ok()?;
-    if r.status != StatusCode::OK {
-        return None;
-    }
-    let t = r.text();
+    let t = metrics_text(&mut c, headers).await?;
     Some(Snapshot {
         batch_sum: metric_sum(&t, "posecast_batch_size_sum"),
         batch_count: metric_sum(&t, "posecast_batch_size_count"),

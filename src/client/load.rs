@@ -54,6 +54,13 @@ pub async fn ready_model(url: &HttpUrl, headers: &[(&str, &str)]) -> Result<(Con
     Ok((control, m["models"][0].take()))
 }
 
+/// The server's `/metrics` text, or `None` when it cannot be had (a load generator then reports
+/// without the server's side).
+pub async fn metrics_text(conn: &mut Connection, headers: &[(&str, &str)]) -> Option<String> {
+    let r = conn.get("/metrics", headers).await.ok()?;
+    (r.status == StatusCode::OK).then(|| r.text())
+}
+
 /// Sum of every sample of `name` (all label sets) in Prometheus text.
 pub fn metric_sum(text: &str, name: &str) -> f64 {
     text.lines()

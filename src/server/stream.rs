@@ -266,13 +266,13 @@ pub(super) async fn stream(
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let ws = ws.map_err(|r| ApiError::UpgradeRequired(r.body_text()))?;
-    if *st.sessions.stop.borrow() {
+    if st.sessions.stopping() {
         return Err(ApiError::ShuttingDown);
     }
     if !st.batcher.is_ready() {
         return Err(ApiError::NotReady);
     }
-    let Ok(permit) = st.sessions.permits.clone().try_acquire_owned() else {
+    let Some(permit) = st.sessions.permit() else {
         st.metrics.stream_session_closed("too_many_sessions");
         return Err(ApiError::TooManySessions { max: st.sessions.max });
     };
@@ -425,7 +425,7 @@ impl Session {
     /// Returns the reason (a metric label) and the close frame to send.
     async fn read_loop(&mut self, mut stream: SplitStream<WebSocket>) -> (&'static str, Option<CloseFrame>) {
         let idle = self.st.opts.session_idle_timeout;
-        let mut stop = self.st.sessions.stop.subscribe();
+        let mut stop = self.st.sessions.stop_signal();
         let mut deadline = tokio::time::Instant::now() + idle;
         loop {
             tokio::select! {

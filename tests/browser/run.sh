@@ -55,10 +55,8 @@ fi
 # drive.py's `websockets`, in the venv tests/interop/stream_client.sh uses; false (after a
 # SKIPPED line) only when PyPI cannot be reached.
 venv="${POSECAST_STREAM_VENV:-target/stream-venv}"
-websockets_version="15.0.1"
 ensure_websockets_venv() {
-  "$venv/bin/python" -c "import websockets, sys; sys.exit(websockets.__version__ != '$websockets_version')" >/dev/null 2>&1 && return 0
-  python_venv_with "$venv" "$out/pip.log" "websockets==$websockets_version" && return 0
+  websockets_venv "$venv" "$out/pip.log" && return 0
   echo "tests/browser: SKIPPED the driven scenarios (files picked and dropped, a session watched): PyPI cannot be reached to install websockets ($(tail -n1 "$out/pip.log"))"
   return 1
 }

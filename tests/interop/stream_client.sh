@@ -16,18 +16,15 @@ source tests/lib.sh
 venv="${POSECAST_STREAM_VENV:-target/stream-venv}"
 shared="${POSECAST_SHARED:-../shared}"
 fixture="$shared/fixtures/pose-estimators/mhformer_sample_video_3d.json"
-websockets_version="15.0.1"
 frames=60
 started=$SECONDS
 say() { echo "[stream_client.sh] $*" >&2; }
 [ -f "$fixture" ] || { say "FAILED: $fixture not found (set POSECAST_SHARED)"; exit 1; }
 mkdir -p target
 
-if ! "$venv/bin/python" -c "import websockets, sys; sys.exit(websockets.__version__ != '$websockets_version')" >/dev/null 2>&1; then
-  if ! python_venv_with "$venv" target/stream-pip.log "websockets==$websockets_version"; then
-    echo "SKIPPED: tests/interop/stream_client.sh: PyPI cannot be reached to install websockets ($(tail -n1 target/stream-pip.log))"
-    exit 0
-  fi
+if ! websockets_venv "$venv" target/stream-pip.log; then
+  echo "SKIPPED: tests/interop/stream_client.sh: PyPI cannot be reached to install websockets ($(tail -n1 target/stream-pip.log))"
+  exit 0
 fi
 
 serve_posecast target/stream-serve.log
