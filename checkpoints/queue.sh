@@ -1,0 +1,144 @@
+#!/usr/bin/env bash
+# The training queue: the runs this CPU owes, in order, each resumed from its checkpoint, one
+# at a time. Run from the repository root (the paths below are relative to it):
+#
+#   checkpoints/queue.sh status      each run: epochs logged of 50, checkpoint, running or not
+#   checkpoints/queue.sh start       in the background (nohup), logging to $QUEUE_OUT; resumes
+#                                    the first unfinished run, then goes on to the next
+#   checkpoints/queue.sh stop        Ctrl-C to the running trainer (it writes a checkpoint at
+#                                    its next step), waits for it to exit; the queue stops too
+#   checkpoints/queue.sh next        the first unfinished run's command line, for reading
+#
+# A run is finished when its log holds a row for every epoch. The queue goes on to the next run
+# only after one finishes; a trainer that stops early (Ctrl-C, a failure) stops the queue, so
+# a session's end never starts the next model by accident. Commit the files of a run
+# (`NAME.best.safetensors`, `.ckpt.safetensors`, `.log.csv`) at most once a session.
+#
+# The trainer binary: $POSECAST_TRAIN_BIN, else target/release/posecast (build it with
+# `cargo build --release --bin posecast`: the default features include the trainer; docker/
+# test.sh overwrites that path with a build without it, so keep a copy outside target/).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin="${POSECAST_TRAIN_BIN:-target/release/posecast}"
+out="${QUEUE_OUT:-checkpoints/queue.out}"
+pidfile=checkpoints/queue.pid
+h36m=../shared/data/h36m
+cmu=../shared/data/cmu
+epochs=50
+
+# NAME|ARGS: the order of DEVELOPERS.md ("clean 10 -> 25, H36M-17 10 -> 25, clean 10 -> 10, then
+# CMU and the 5-10-15 variant").
+runs=(
+  "tim-h36m-10-25-clean|--data $h36m --input-n 10 --output-n 25"
+  "tim-h36m17-10-25|--data $h36m --layout h36m-17 --input-n 10 --output-n 25"
+  "tim-h36m-10-10-clean|--data $h36m --input-n 10 --output-n 10"
+  "tim-cmu-10-25|--data $cmu --dataset cmu --input-n 10 --output-n 25"
+  "tim-h36m-5-10-15-10-25|--data $h36m --tim 5-10-15 --input-n 15 --output-n 25"
+)
+
+epochs_logged() { # rows after the header of NAME's log
+  local log="checkpoints/$1.log.csv"
+  [ -f "$log" ] && echo $(( $(wc -l <"$log") - 1 )) || echo 0
+}
+
+command_for() { # the trainer's command line for run NAME with ARGS
+  local name=$1 args=$2 c="checkpoints/$1"
+  local resume=""
+  [ -f "$c.ckpt.safetensors" ] && resume="--resume $c.ckpt.safetensors"
+  echo "$bin train $args --epochs $epochs --out $c.best.safetensors --checkpoint $c.ckpt.safetensors --log $c.log.csv $resume --quiet"
+}
+
+trainer_pid() { # the running trainer's PID, if any
+  [ -f "$pidfile" ] || return 1
+  local pid
+  pid=$(cat "$pidfile")
+  kill -0 "$pid" 2>/dev/null && echo "$pid"
+}
+
+first_unfinished() {
+  for r in "${runs[@]}"; do
+    local name=${r%%|*}
+    if [ "$(epochs_logged "$name")" -lt "$epochs" ]; then
+      echo "$r"
+      return 0
+    fi
+  done
+  return 1
+}
+
+run_queue() { # the foreground loop `start` puts in the background
+  while r=$(first_unfinished); do
+    local name=${r%%|*} args=${r#*|}
+    local before cmd
+    before=$(epochs_logged "$name")
+    cmd=$(command_for "$name" "$args")
+    echo "$(date -u +%FT%TZ) queue: $name from epoch $((before + 1)): $cmd"
+    # A background job of a non-interactive shell starts with SIGINT ignored (and this loop is
+    # one, under nohup): give the trainer SIGINT back so `stop`'s Ctrl-C reaches it.
+    # shellcheck disable=SC2086 # the arguments are words by design
+    env --default-signal=INT $cmd &
+    echo $! >"$pidfile"
+    local rc=0
+    wait $! || rc=$?
+    rm -f "$pidfile"
+    local after
+    after=$(epochs_logged "$name")
+    echo "$(date -u +%FT%TZ) queue: $name exited $rc at $after/$epochs epochs"
+    if [ "$rc" != 0 ] || [ "$after" -lt "$epochs" ]; then
+      echo "$(date -u +%FT%TZ) queue: stopped ($name is not finished: resume with checkpoints/queue.sh start)"
+      return 0
+    fi
+  done
+  echo "$(date -u +%FT%TZ) queue: every run is finished"
+}
+
+case "${1:-status}" in
+  status)
+    running=$(trainer_pid || true)
+    for r in "${runs[@]}"; do
+      name=${r%%|*}
+      ckpt=no
+      [ -f "checkpoints/$name.ckpt.safetensors" ] && ckpt=yes
+      printf '%-26s %2d/%d epochs  checkpoint: %-3s\n' "$name" "$(epochs_logged "$name")" "$epochs" "$ckpt"
+    done
+    if [ -n "$running" ]; then echo "running: PID $running ($(tr '\0' ' ' </proc/"$running"/cmdline | cut -c1-120)...)"; else echo "running: none"; fi
+    ;;
+  next)
+    r=$(first_unfinished) || { echo "every run is finished"; exit 0; }
+    command_for "${r%%|*}" "${r#*|}"
+    ;;
+  start)
+    if pid=$(trainer_pid); then
+      echo "a trainer already runs (PID $pid)" >&2
+      exit 1
+    fi
+    # A trainer started by hand in this checkout writes the same files: refuse. One elsewhere
+    # only shares the CPU: say so.
+    for pid in $(pgrep -f "posecast[^ ]* train " || true); do
+      what="$(tr '\0' ' ' </proc/"$pid"/cmdline 2>/dev/null | cut -c1-120)"
+      if [ "$(readlink /proc/"$pid"/cwd 2>/dev/null)" = "$PWD" ]; then
+        echo "a trainer started outside the queue runs in this checkout (PID $pid: $what): stop it first" >&2
+        exit 1
+      fi
+      echo "note: another trainer shares this CPU (PID $pid: $what)" >&2
+    done
+    [ -x "$bin" ] || { echo "no trainer binary at $bin (set POSECAST_TRAIN_BIN)" >&2; exit 1; }
+    "$bin" train --help 2>/dev/null | grep -q -- '--resume' ||
+      { echo "$bin has no trainer (built without the train feature?)" >&2; exit 1; }
+    nohup "$0" run-queue >>"$out" 2>&1 &
+    sleep 1
+    echo "queue started (log $out): $(tail -n 1 "$out")"
+    ;;
+  run-queue) run_queue ;;
+  stop)
+    pid=$(trainer_pid) || { echo "no trainer runs"; exit 0; }
+    kill -INT "$pid"
+    echo "Ctrl-C sent to PID $pid; waiting for its checkpoint"
+    while kill -0 "$pid" 2>/dev/null; do sleep 2; done
+    echo "stopped: $(tail -n 2 "$out" | head -n 1)"
+    ;;
+  *)
+    echo "usage: checkpoints/queue.sh status|start|stop|next" >&2
+    exit 2
+    ;;
+esac
