@@ -33,7 +33,8 @@ pub struct ModelConfig {
     pub input_n: usize,
     /// Forecast frames it produces.
     pub output_n: usize,
-    /// Graph nodes: joint coordinates (22 joints x xyz = 66 for Human3.6M).
+    /// Graph nodes: joint coordinates (22 joints x xyz = 66 for Human3.6M, 14 x 3 = 42 for
+    /// its 17-joint subset).
     pub nodes: usize,
     /// Raw frames copied into the features ahead of the convolution outputs.
     pub raw_frames: usize,
@@ -44,7 +45,8 @@ pub struct ModelConfig {
     pub fps: u32,
     /// BatchNorm epsilon.
     pub bn_eps: f32,
-    /// The skeleton the nodes are coordinates of (`__metadata__["skeleton"]`: `h36m`, `cmu`):
+    /// The skeleton the nodes are coordinates of (`__metadata__["skeleton"]`: `h36m`, `h36m-17`,
+    /// `cmu`):
     /// which joints the server accepts and returns and which test protocol scores the model.
     #[serde(serialize_with = "skeleton_name")]
     pub skeleton: &'static Skeleton,
@@ -133,7 +135,7 @@ impl ModelConfig {
     /// The paper's model for a skeleton: one graph node per predicted joint coordinate.
     pub fn paper_for(skeleton: &'static Skeleton, input_n: usize, output_n: usize) -> Self {
         ModelConfig {
-            name: format!("tim-{}-{input_n}-{output_n}", skeleton.name),
+            name: format!("tim-{}-{input_n}-{output_n}", skeleton.model_tag()),
             input_n,
             output_n,
             nodes: skeleton.model_dim(),
@@ -155,7 +157,7 @@ impl ModelConfig {
         self.banks = layout.banks();
         if layout != (TimLayout { lengths: &[5, 10], constant_kernels: false }) {
             let tag = layout.name().replace(' ', "-");
-            self.name = format!("tim-{}-{tag}-{}-{}", self.skeleton.name, self.input_n, self.output_n);
+            self.name = format!("tim-{}-{tag}-{}-{}", self.skeleton.model_tag(), self.input_n, self.output_n);
         }
         self
     }

@@ -17,7 +17,7 @@ use safetensors::SafeTensors;
 
 use crate::config::{ConfigError, ModelConfig, TimBank, PAPER_BANKS};
 use crate::data::audit::RecordingRef;
-use crate::data::skeleton::{Skeleton, H36M};
+use crate::data::skeleton::{Skeleton, H36M, SKELETONS};
 
 pub mod fold;
 pub mod tree;
@@ -183,7 +183,7 @@ fn infer_config(st: &SafeTensors, meta: &BTreeMap<String, String>) -> Result<Mod
             let s = Skeleton::by_name(v).ok_or_else(|| WeightError::Metadata {
                 key: "skeleton".into(),
                 value: v.clone(),
-                why: "known skeletons: h36m, cmu".into(),
+                why: format!("known skeletons: {}", SKELETONS.map(|s| s.name).join(", ")),
             })?;
             if s.model_dim() != nodes {
                 return Err(WeightError::Metadata {

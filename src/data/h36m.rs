@@ -49,6 +49,8 @@ pub enum DataError {
     UnknownAction(String),
     #[error("unknown CMU-Mocap action `{0}`; known: {known}", known = super::cmu::ACTIONS.join(", "))]
     UnknownCmuAction(String),
+    #[error("recordings of the {found} skeleton cannot give windows of the {wanted} model")]
+    Skeleton { found: &'static str, wanted: &'static str },
 }
 
 /// One recording as joint positions: `frames` x full pose (96 = 32 joints x xyz for
@@ -246,6 +248,19 @@ impl Dataset {
         Ok(ds)
     }
 
+    /// The same windows for a model of another skeleton with the same kinematics (the
+    /// 17-joint [`super::skeleton::H36M17`] model on Human3.6M recordings): the joint positions
+    /// stay, [`Dataset::model_window`] gives that skeleton's predicted joints.
+    pub fn with_skeleton(mut self, skeleton: &'static Skeleton) -> Result<Self, DataError> {
+        for seq in &mut self.sequences {
+            if seq.skeleton.parent != skeleton.parent || seq.skeleton.offset != skeleton.offset {
+                return Err(DataError::Skeleton { found: seq.skeleton.name, wanted: skeleton.name });
+            }
+            seq.skeleton = skeleton;
+        }
+        Ok(self)
+    }
+
     pub fn len(&self) -> usize {
         self.windows.len()
     }
@@ -343,6 +358,15 @@ mod tests {
         // Node 0 is joint 2's x; frame t of the window is sequence frame 5 + t.
         assert_eq!(w[3], ds.sequences[1].frame(8)[6]);
         assert!(Dataset::all_windows(&dir.path().join("nope"), &[1], &["walking"], 10).is_err());
+        // The 17-joint model's windows: its 14 predicted joints of the same positions.
+        let ds17 = ds.clone().with_skeleton(&crate::data::skeleton::H36M17).unwrap();
+        let mut w17 = vec![0f32; 42 * 10];
+        ds17.model_window(11, &mut w17);
+        // Joint 12's x is node 12 of the 17-joint model (its 5th predicted joint) and node 24
+        // of the 22-joint one (its 9th).
+        assert_eq!(&w17[12 * 10..13 * 10], &w[24 * 10..25 * 10]);
+        assert_eq!(ds17.full_window(11), ds.full_window(11));
+        assert!(ds.with_skeleton(&crate::data::skeleton::CMU).is_err());
     }
 
     #[test]

@@ -3,6 +3,22 @@
 //! columns that hold each joint's exponential map, and which joints the model predicts. These are data
 //! constants of the dataset (the same numbers as `testvectors/skeleton.json`); the
 //! kinematics that uses them is in [`super::fk`].
+//!
+//! A [`Skeleton`] is also what a model is a model of: [`H36M`] (22 predicted joints, 66 graph
+//! nodes), [`CMU`] (25, 75) and [`H36M17`], the 17 joints of 3D pose estimators (VideoPose3D,
+//! MotionBERT, MHFormer): the same 32-joint recordings and forward kinematics as [`H36M`], but
+//! the model predicts only the 14 of those 17 that move once the root's motion is removed
+//! (all but the pelvis 0 and the hips 1 and 6), 42 graph nodes. What the other fields mean
+//! for it:
+//! - `model_layout` and `full_layout` are both `h36m-17`: the 14 predicted joints are no frame
+//!   anyone sends, and a 17-joint model cannot give back 32 joints (it never learnt the toes,
+//!   hand ends or spine base), so the 17-joint frame is the one layout it takes and answers in;
+//!   its 3 fixed joints are placed where the reference skeleton has them in the root frame
+//!   ([`Skeleton::rest_position`]).
+//! - `duplicates` is empty: the duplicated joints of the 32-joint skeleton are not among the 17.
+//! - `scored` (the joints the test protocol averages over) is the 17, where the other two
+//!   skeletons score all their joints; `posecast eval --layout h36m-17` scores a 22-joint model
+//!   on the same 17 for comparison.
 
 /// Number of joints in the Human3.6M skeleton.
 pub const JOINTS: usize = 32;
@@ -94,20 +110,74 @@ const fn predicted_joints<const N: usize>(joints: usize, ignored: &[usize]) -> [
     out
 }
 
+/// `joints` without those in `ignored`, in order; `N` must be their count (checked at compile
+/// time, as in [`predicted_joints`]).
+const fn without<const N: usize>(joints: &[usize], ignored: &[usize]) -> [usize; N] {
+    let mut out = [0usize; N];
+    let mut n = 0;
+    let mut k = 0;
+    while k < joints.len() {
+        let mut is_ignored = false;
+        let mut i = 0;
+        while i < ignored.len() {
+            if ignored[i] == joints[k] {
+                is_ignored = true;
+            }
+            i += 1;
+        }
+        if !is_ignored {
+            assert!(n < N, "more joints than the table holds");
+            out[n] = joints[k];
+            n += 1;
+        }
+        k += 1;
+    }
+    assert!(n == N, "fewer joints than the table holds");
+    out
+}
+
+/// `0, 1, ..., N - 1`: every joint of an `N`-joint skeleton.
+const fn all_joints<const N: usize>() -> [usize; N] {
+    let mut out = [0usize; N];
+    let mut j = 0;
+    while j < N {
+        out[j] = j;
+        j += 1;
+    }
+    out
+}
+
 /// The 22 joints whose coordinates the model predicts, in order.
 pub const PREDICTED_JOINTS: [usize; 22] = predicted_joints(JOINTS, &IGNORED_JOINTS);
+
+/// The skeleton joint of each H36M-17 joint, in the frame order of VideoPose3D and MotionBERT
+/// (`../shared/fixtures/pose-estimators/README.md`): pelvis, right hip, knee, ankle, left hip,
+/// knee, ankle, spine, thorax, neck/nose, head, left shoulder, elbow, wrist, right shoulder,
+/// elbow, wrist.
+pub const H36M17_JOINTS: [usize; 17] = [0, 1, 2, 3, 6, 7, 8, 12, 13, 14, 15, 17, 18, 19, 25, 26, 27];
+
+/// The H36M-17 joints that stay put once the root's motion is removed: the pelvis and hips.
+pub const H36M17_FIXED_JOINTS: [usize; 3] = [0, 1, 6];
+
+/// The 14 H36M-17 joints an H36M-17 model predicts, in order.
+pub const H36M17_PREDICTED_JOINTS: [usize; 14] = without(&H36M17_JOINTS, &H36M17_FIXED_JOINTS);
+
+/// Every Human3.6M and every CMU-Mocap joint, in order (the scored joints of both).
+const ALL_H36M_JOINTS: [usize; JOINTS] = all_joints();
+const ALL_CMU_JOINTS: [usize; CMU_JOINTS] = all_joints();
 
 /// Coordinates per full pose (32 joints x xyz) and per model pose (22 joints x xyz).
 pub const FULL_DIM: usize = JOINTS * 3;
 pub const MODEL_DIM: usize = PREDICTED_JOINTS.len() * 3;
 
 /// A skeleton of the reference forward kinematics, with what the model and the evaluation do
-/// with each joint: Human3.6M ([`H36M`], 32 joints, 22 predicted) or CMU-Mocap ([`CMU`], 38
-/// joints, 25 predicted). The data pipeline, the evaluation and the model's config name one;
-/// the constants above are Human3.6M's, kept for the code that only ever sees that dataset.
+/// with each joint: Human3.6M ([`H36M`], 32 joints, 22 predicted), its 17-joint subset
+/// ([`H36M17`], 14 predicted; see the module docs) or CMU-Mocap ([`CMU`], 38 joints, 25
+/// predicted). The data pipeline, the evaluation and the model's config name one; the
+/// constants above are Human3.6M's, kept for the code that only ever sees that dataset.
 #[derive(Debug, PartialEq)]
 pub struct Skeleton {
-    /// How weights' metadata and `/v1/models` name it: `h36m` or `cmu`.
+    /// How weights' metadata and `/v1/models` name it: `h36m`, `h36m-17` or `cmu`.
     pub name: &'static str,
     /// Human-readable dataset name.
     pub dataset: &'static str,
@@ -122,6 +192,8 @@ pub struct Skeleton {
     /// Layout names of a model frame and a full frame (`h36m-22`, `h36m-32`, ...).
     pub model_layout: &'static str,
     pub full_layout: &'static str,
+    /// The joints the test protocol averages its error over.
+    pub scored: &'static [usize],
 }
 
 impl Skeleton {
@@ -142,13 +214,38 @@ impl Skeleton {
     }
     /// The skeleton a name from metadata or the command line denotes.
     pub fn by_name(name: &str) -> Option<&'static Skeleton> {
-        [&H36M, &CMU].into_iter().find(|s| s.name == name)
+        SKELETONS.into_iter().find(|s| s.name == name)
     }
     /// The skeleton whose model has this many graph nodes (for weight files without metadata).
     pub fn by_model_dim(nodes: usize) -> Option<&'static Skeleton> {
-        [&H36M, &CMU].into_iter().find(|s| s.model_dim() == nodes)
+        SKELETONS.into_iter().find(|s| s.model_dim() == nodes)
+    }
+    /// Whether this is a Human3.6M skeleton (the 22- or the 17-joint model's): the data, the
+    /// S5 protocol and the kinematics are Human3.6M's.
+    pub fn is_h36m(&self) -> bool {
+        self.dataset == H36M.dataset
+    }
+    /// How model names spell the skeleton: its name without hyphens (`tim-h36m17-10-25`).
+    pub fn model_tag(&self) -> String {
+        self.name.replace('-', "")
+    }
+    /// Joint `joint`'s place in the rest pose, root at the origin (the sum of the bone offsets
+    /// from the root down to it): where a joint that does not move in the root frame (the root
+    /// and its children) always is.
+    pub fn rest_position(&self, joint: usize) -> [f64; 3] {
+        let mut p = [0.0; 3];
+        let mut j = joint as i32;
+        while j >= 0 {
+            let o = self.offset[j as usize];
+            p = [p[0] + o[0], p[1] + o[1], p[2] + o[2]];
+            j = self.parent[j as usize];
+        }
+        p
     }
 }
+
+/// Every skeleton a model may have.
+pub static SKELETONS: [&Skeleton; 3] = [&H36M, &H36M17, &CMU];
 
 const H36M_DUPLICATES: [(usize, usize); 6] = {
     let mut out = [(0, 0); 6];
@@ -170,6 +267,21 @@ pub static H36M: Skeleton = Skeleton {
     duplicates: &H36M_DUPLICATES,
     model_layout: "h36m-22",
     full_layout: "h36m-32",
+    scored: &ALL_H36M_JOINTS,
+};
+
+/// Human3.6M's 17 pose-estimator joints: the same recordings and kinematics as [`H36M`], 14
+/// predicted joints (42 graph nodes); see the module docs for what its fields mean.
+pub static H36M17: Skeleton = Skeleton {
+    name: "h36m-17",
+    dataset: "Human3.6M",
+    parent: &PARENT,
+    offset: &OFFSET_MM,
+    predicted: &H36M17_PREDICTED_JOINTS,
+    duplicates: &[],
+    model_layout: "h36m-17",
+    full_layout: "h36m-17",
+    scored: &H36M17_JOINTS,
 };
 
 /// Joints in the CMU-Mocap skeleton of the reference (`_some_variables_cmu`).
@@ -245,6 +357,7 @@ pub static CMU: Skeleton = Skeleton {
     duplicates: &CMU_DUPLICATES,
     model_layout: "cmu-25",
     full_layout: "cmu-38",
+    scored: &ALL_CMU_JOINTS,
 };
 
 #[cfg(test)]
@@ -258,8 +371,17 @@ mod tests {
         assert_eq!(CMU_PREDICTED_JOINTS[..4], [3, 4, 5, 6]);
         assert_eq!(PREDICTED_JOINTS[..6], [2, 3, 4, 5, 7, 8]);
         assert_eq!(predicted_joints::<3>(5, &[0, 3]), [1, 2, 4]);
-        for s in [&H36M, &CMU] {
+        assert_eq!((H36M17.joints(), H36M17.model_dim(), H36M17.full_dim()), (32, 42, 96));
+        assert_eq!(H36M17_PREDICTED_JOINTS, [2, 3, 7, 8, 12, 13, 14, 15, 17, 18, 19, 25, 26, 27]);
+        assert_eq!((H36M.scored.len(), H36M17.scored, CMU.scored.len()), (32, &H36M17_JOINTS[..], 38));
+        assert_eq!(H36M17.model_tag(), "h36m17");
+        // The hips rest at their bone offsets; the spine joint 12 above the spine base 11.
+        assert_eq!(H36M17.rest_position(6), OFFSET_MM[6]);
+        assert!((H36M.rest_position(12)[1] - 233.483263).abs() < 1e-9);
+        assert!(H36M.is_h36m() && H36M17.is_h36m() && !CMU.is_h36m());
+        for s in SKELETONS {
             assert_eq!(s.offset.len(), s.joints());
+            assert!(s.predicted.iter().all(|j| s.scored.contains(j)), "{}: every predicted joint is scored", s.name);
             assert!(s.parent.iter().enumerate().all(|(j, &p)| p < j as i32), "{}: parents come first", s.name);
             // A duplicated joint is never predicted; its source always is.
             for &(dst, src) in s.duplicates {

@@ -15,8 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::skeleton::{Skeleton, CMU, CMU_JOINTS, CMU_PREDICTED_JOINTS, FULL_DIM, H36M, JOINTS, MODEL_DIM, PREDICTED_JOINTS};
 
-/// The skeleton joint of each H36M-17 joint.
-pub const H36M17_JOINTS: [usize; 17] = [0, 1, 2, 3, 6, 7, 8, 12, 13, 14, 15, 17, 18, 19, 25, 26, 27];
+pub use crate::data::skeleton::H36M17_JOINTS;
 
 static ALL_JOINTS: [usize; CMU_JOINTS] = {
     let mut out = [0usize; CMU_JOINTS];
