@@ -1,6 +1,11 @@
 //! `posecast eval`: MPJPE of a weight file or a baseline on a test protocol. Human3.6M S5 in
 //! the root frame (optionally beside a training log's epoch and zero-velocity), the same
 //! windows in the world frame, or CMU-Mocap's test files beside zero-velocity.
+//!
+//! `--layout` names the joints the errors average over: `h36m-32` (the paper's, all 32) or
+//! `h36m-17` (the 17 of 3D pose estimators), by default the model's own (`h36m-17` for an
+//! H36M-17 model, which forecasts no other). A 22-joint model or zero-velocity with
+//! `--layout h36m-17` is scored on the same 17 joints as an H36M-17 model.
 
 use std::path::{Path, PathBuf};
 
@@ -9,6 +14,7 @@ use posecast::backend::{Backend, BackendKind};
 use posecast::baseline::ZeroVelocity;
 use posecast::data::skeleton::H36M;
 use posecast::data::Protocol;
+use posecast::forecast::Layout;
 use posecast::eval;
 use posecast::eval::compare::{Comparison, TrainingLog};
 
@@ -25,6 +31,26 @@ pub enum Baseline {
 pub enum EvalFrame {
     Root,
     World,
+}
+
+/// `--layout`: the joints the errors average over.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScoredLayout {
+    /// All 32 Human3.6M joints (the paper's protocol).
+    #[value(name = "h36m-32")]
+    H36m32,
+    /// The 17 joints of 3D pose estimators (VideoPose3D, MotionBERT, MHFormer).
+    #[value(name = "h36m-17")]
+    H36m17,
+}
+
+impl From<ScoredLayout> for Layout {
+    fn from(l: ScoredLayout) -> Self {
+        match l {
+            ScoredLayout::H36m32 => Layout::Joints32,
+            ScoredLayout::H36m17 => Layout::H36m17,
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -48,6 +74,10 @@ pub struct EvalArgs {
     output_n: usize,
     #[arg(long, value_enum, default_value = "standard")]
     protocol: Protocol,
+    /// The joints the errors average over: `h36m-32` (all 32, the paper's) or `h36m-17` (the
+    /// 17 of 3D pose estimators). Default: the model's own (`h36m-17` for an H36M-17 model).
+    #[arg(long, value_enum)]
+    layout: Option<ScoredLayout>,
     /// `world`: keep the recordings' real root motion and score in world coordinates
     /// (standard windows; posecast with its root forecast, zero- and constant velocity).
     #[arg(long, value_enum, default_value = "root", conflicts_with_all = ["compare_log", "with_zero_velocity", "baseline"])]
@@ -102,11 +132,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
         );
     }
     if skeleton.name == "cmu" {
-        if args.frame == EvalFrame::World || log.is_some() || args.protocol != Protocol::Standard {
-            bail!("--dataset cmu scores the CMU test windows only (no --frame world, --compare-log or --protocol all)");
+        if args.frame == EvalFrame::World || log.is_some() || args.protocol != Protocol::Standard || args.layout.is_some() {
+            bail!("--dataset cmu scores the CMU test windows only (no --frame world, --compare-log, --protocol all or --layout)");
         }
         return cmu(&args, model.as_ref());
     }
+    let scored: Option<Layout> = args.layout.map(Layout::from).or((skeleton.full_layout == Layout::H36m17.name()).then_some(Layout::H36m17));
     let actions = posecast::data::h36m::parse_actions(&args.actions)?;
     if let Some(w) = &args.weights {
         warn_of_test_leaks(w, &args.data)?;
@@ -115,10 +146,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         if args.protocol != Protocol::Standard {
             bail!("--frame world scores the standard windows only");
         }
+        if skeleton != &H36M || args.layout.is_some() {
+            bail!("--frame world scores 32-joint world poses of a 22-joint model (no --layout, no H36M-17 model)");
+        }
         let report = eval::world::evaluate_world(model.as_ref(), &args.data, &actions)?;
         return print_report(&report, args.json, |r| r.table(args.markdown));
     }
-    let report = eval::evaluate(model.as_ref(), &args.data, args.protocol, &actions)?;
+    let report = eval::evaluate_on(model.as_ref(), &args.data, args.protocol, &actions, scored)?;
     if args.json {
         return print_json_pretty(&report);
     }
@@ -136,8 +170,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
     }
     if args.with_zero_velocity {
         let c = model.config();
-        let zero = ZeroVelocity::new(c.input_n, c.output_n);
-        table.push_report("zero-velocity", &eval::evaluate(&zero, &args.data, args.protocol, &actions)?);
+        let zero = ZeroVelocity::for_skeleton(c.skeleton, c.input_n, c.output_n);
+        table.push_report("zero-velocity", &eval::evaluate_on(&zero, &args.data, args.protocol, &actions, scored)?);
     }
     print!("{}", table.render(args.markdown));
     Ok(())

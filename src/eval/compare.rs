@@ -391,6 +391,7 @@ mod tests {
             actions: map,
             average: vec![],
             skipped: vec![],
+            scored: "h36m-32",
         }
     }
 

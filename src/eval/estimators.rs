@@ -107,6 +107,9 @@ pub fn evaluate_fixture(model: &dyn Backend, name: &str, frames: &[Vec<Point>], 
     if c.output_n < max_h {
         bail!("model {} forecasts {} frames; this needs {max_h}", c.name, c.output_n);
     }
+    if c.skeleton != &crate::data::skeleton::H36M {
+        bail!("model {} is not a 22-joint Human3.6M model: this comparison runs the 22-joint model on 17-joint input", c.name);
+    }
     let bones = retarget::bones(Layout::H36m17).context("H36M-17 bones")?;
     let axes = Axes { units: Units::Millimetres, up: Up::MinusY };
     let converted: Vec<Vec<Point>> = frames.iter().map(|f| f.iter().map(|p| axes.to_posecast(*p)).collect()).collect();

@@ -4,6 +4,12 @@
 //! from their sources, then average the joint distance over all joints (32 / 38) and over
 //! the windows. Human3.6M is scored on S5 ([`evaluate`]); CMU-Mocap on its test files, 8
 //! windows each ([`evaluate_cmu`], the paper's Table 3: 80, 160, 320, 400 and 1000 ms).
+//!
+//! The joints averaged over are the model's skeleton's `scored` ones: all 32 (38) for the
+//! paper's models, the 17 of `h36m-17` for an H36M-17 model (its 3 fixed joints kept from the
+//! ground truth, as the 22-joint model's 4 are). [`evaluate_on`] scores a model on a subset
+//! named by a layout: `posecast eval --layout h36m-17` puts a 22-joint model (or zero-velocity)
+//! on the same 17 joints as an H36M-17 model, the comparison.
 
 pub mod compare;
 pub mod estimators;
@@ -16,8 +22,10 @@ use serde::Serialize;
 
 use crate::backend::Backend;
 use crate::data::h36m::{DataError, ACTIONS};
+use crate::config::ModelConfig;
 use crate::data::protocol::{test_set, Protocol, TestSet};
 use crate::data::Dataset;
+use crate::pose::layout::Layout;
 
 /// The horizons the literature reports, in ms.
 pub const HORIZONS_MS: [u32; 6] = [80, 160, 320, 400, 560, 1000];
@@ -38,6 +46,8 @@ pub struct EvalReport {
     pub actions: serde_json::Map<String, serde_json::Value>,
     pub average: Vec<f64>,
     pub skipped: Vec<String>,
+    /// The layout whose joints the errors average over (`h36m-32`, `h36m-17`, `cmu-38`).
+    pub scored: &'static str,
 }
 
 impl EvalReport {
@@ -60,6 +70,9 @@ impl EvalReport {
         if !self.skipped.is_empty() {
             s += &format!("skipped (incomplete data): {}\n", self.skipped.join(", "));
         }
+        if self.scored == Layout::H36m17.name() {
+            s += &format!("MPJPE over the {} joints of {}\n", Layout::H36m17.joints().len(), self.scored);
+        }
         s
     }
 }
@@ -78,6 +91,27 @@ pub enum EvalError {
     Skeleton(String),
 }
 
+/// The joints to average over: the layout's (a subset of what the model forecasts), else the
+/// model's skeleton's own, with the layout that names them.
+pub fn scored_joints(config: &ModelConfig, layout: Option<Layout>) -> Result<(&'static [usize], &'static str), EvalError> {
+    let s = config.skeleton;
+    let Some(layout) = layout else { return Ok((s.scored, s.full_layout)) };
+    let joints = layout.joints();
+    let scorable = (layout.is_full() || layout == Layout::H36m17) && joints.iter().all(|j| s.scored.contains(j));
+    if layout.skeleton().dataset != s.dataset || !scorable {
+        return Err(EvalError::Skeleton(format!(
+            "model `{}` ({} skeleton `{}`) cannot be scored on the joints of {}: it forecasts those of {}",
+            config.name,
+            s.dataset,
+            s.name,
+            layout.name(),
+            s.full_layout
+        )));
+    }
+    Ok((joints, layout.name()))
+}
+
+
 /// Future-frame indices scored for a forecast of `output_n` frames at `frame_ms` a frame.
 pub fn eval_frames(output_n: usize, frame_ms: u32) -> Vec<(u32, usize)> {
     eval_frames_at(&HORIZONS_MS, output_n, frame_ms)
@@ -92,8 +126,14 @@ pub fn eval_frames_at(horizons_ms: &[u32], output_n: usize, frame_ms: u32) -> Ve
         .collect()
 }
 
-/// Sum over windows of the per-horizon MPJPE, for a set of windows.
+/// Sum over windows of the per-horizon MPJPE over the model's scored joints, for a set of
+/// windows of the model's skeleton.
 pub fn score_windows(model: &dyn Backend, ds: &Dataset, frames: &[(u32, usize)]) -> Result<Vec<f64>, EvalError> {
+    score_windows_on(model, ds, frames, model.config().skeleton.scored)
+}
+
+/// [`score_windows`] averaged over the joints `scored` only.
+pub fn score_windows_on(model: &dyn Backend, ds: &Dataset, frames: &[(u32, usize)], scored: &[usize]) -> Result<Vec<f64>, EvalError> {
     let c = model.config();
     let (k, n_in, t) = (c.nodes, c.input_n, c.seq_len());
     let mut sums = vec![0f64; frames.len()];
@@ -111,7 +151,7 @@ pub fn score_windows(model: &dyn Backend, ds: &Dataset, frames: &[(u32, usize)])
         for (b, &i) in idx.iter().enumerate() {
             let truth = ds.full_window(i);
             let skeleton = ds.sequences[ds.windows[i].0].skeleton;
-            let (full_dim, joints) = (skeleton.full_dim(), skeleton.joints());
+            let full_dim = skeleton.full_dim();
             let pred = &out[b * k * t..(b + 1) * k * t];
             for (h, &(_, fut)) in frames.iter().enumerate() {
                 let frame = n_in + fut;
@@ -127,10 +167,11 @@ pub fn score_windows(model: &dyn Backend, ds: &Dataset, frames: &[(u32, usize)])
                         pose[3 * dst + a] = pose[3 * src + a];
                     }
                 }
-                let err: f64 = (0..joints)
-                    .map(|j| (0..3).map(|a| ((pose[3 * j + a] - gt[3 * j + a]) as f64).powi(2)).sum::<f64>().sqrt())
+                let err: f64 = scored
+                    .iter()
+                    .map(|&j| (0..3).map(|a| ((pose[3 * j + a] - gt[3 * j + a]) as f64).powi(2)).sum::<f64>().sqrt())
                     .sum::<f64>()
-                    / joints as f64;
+                    / scored.len() as f64;
                 sums[h] += err;
             }
         }
@@ -138,17 +179,30 @@ pub fn score_windows(model: &dyn Backend, ds: &Dataset, frames: &[(u32, usize)])
     Ok(sums)
 }
 
-/// Evaluate a forecaster on Human3.6M S5 under a protocol, action by action.
+/// Evaluate a forecaster on Human3.6M S5 under a protocol, action by action, over its
+/// skeleton's scored joints.
 pub fn evaluate(model: &dyn Backend, data: &Path, protocol: Protocol, actions: &[&str]) -> Result<EvalReport, EvalError> {
+    evaluate_on(model, data, protocol, actions, None)
+}
+
+/// [`evaluate`] over the joints of `scored` (see [`scored_joints`]), else the model's own.
+pub fn evaluate_on(
+    model: &dyn Backend,
+    data: &Path,
+    protocol: Protocol,
+    actions: &[&str],
+    scored: Option<Layout>,
+) -> Result<EvalReport, EvalError> {
     let c = model.config();
-    if c.skeleton.name != "h36m" {
+    if !c.skeleton.is_h36m() {
         return Err(EvalError::Skeleton(format!(
             "model `{}` forecasts the {} skeleton; score it with `--dataset {}`",
             c.name, c.skeleton.dataset, c.skeleton.name
         )));
     }
+    let scored = scored_joints(c, scored)?;
     let frames = eval_frames(c.output_n, c.frame_ms());
-    evaluate_with(model, protocol, actions, &frames, |action| test_set(data, action, protocol, c.input_n, c.seq_len()))
+    evaluate_with(model, protocol, actions, &frames, scored, |action| test_set(data, action, protocol, c.input_n, c.seq_len()))
 }
 
 /// Evaluate a CMU-Mocap model on the test files of `actions` (8 windows each), at the
@@ -162,7 +216,10 @@ pub fn evaluate_cmu(model: &dyn Backend, data: &Path, actions: &[&str]) -> Resul
         )));
     }
     let frames = eval_frames_at(&CMU_HORIZONS_MS, c.output_n, c.frame_ms());
-    evaluate_with(model, Protocol::Standard, actions, &frames, |action| crate::data::cmu::test_set(data, action, c.input_n, c.seq_len()))
+    let scored = scored_joints(c, None)?;
+    evaluate_with(model, Protocol::Standard, actions, &frames, scored, |action| {
+        crate::data::cmu::test_set(data, action, c.input_n, c.seq_len())
+    })
 }
 
 fn evaluate_with(
@@ -170,6 +227,7 @@ fn evaluate_with(
     protocol: Protocol,
     actions: &[&str],
     frames: &[(u32, usize)],
+    (scored, scored_layout): (&[usize], &'static str),
     test_set: impl Fn(&str) -> Result<TestSet, DataError>,
 ) -> Result<EvalReport, EvalError> {
     let c = model.config();
@@ -181,6 +239,7 @@ fn evaluate_with(
         actions: serde_json::Map::new(),
         average: vec![0.0; frames.len()],
         skipped: Vec::new(),
+        scored: scored_layout,
     };
     let mut reasons = Vec::new();
     for &action in actions {
@@ -191,7 +250,9 @@ fn evaluate_with(
                 report.skipped.push(action.to_string());
             }
             TestSet::Ready(ds) => {
-                let sums = score_windows(model, &ds, frames)?;
+                // The recordings' joints, as windows of the model's skeleton (its predicted joints).
+                let ds = ds.with_skeleton(c.skeleton)?;
+                let sums = score_windows_on(model, &ds, frames, scored)?;
                 let mean: Vec<f64> = sums.iter().map(|s| s / ds.len() as f64).collect();
                 report.actions.insert(action.to_string(), serde_json::json!(mean));
             }
