@@ -13,7 +13,7 @@ use common::max_abs_diff;
 use posecast::backend::Backend;
 use posecast::config::ModelConfig;
 use posecast::train::model::TimGcn;
-use posecast::train::{train, EngineKind, TrainOptions};
+use posecast::train::{load_checkpoint, train, EngineKind, TrainOptions};
 use posecast::{CpuBackend, ModelWeights};
 
 /// Smooth synthetic motion: each rotation a sinusoid of its own phase and frequency, different
@@ -148,6 +148,79 @@ fn resume_equals_an_uninterrupted_run() {
         let d = max_abs_diff(x, y);
         assert!(d <= 1e-6, "{n} differs by {d} between resumed and uninterrupted runs");
     }
+}
+
+/// `posecast train --layout h36m-17` on the small data, with an S5 walking pair so the
+/// per-epoch test runs: the run resumes bit-exactly, its export names the 17-joint skeleton,
+/// loads back through `ModelWeights` and answers a 51-value request through the CPU backend,
+/// and the log's test columns are the standard protocol over the 17 joints.
+#[test]
+fn an_h36m17_run_resumes_exactly_exports_the_17_joint_model_and_serves_it() {
+    use posecast::data::skeleton::H36M17;
+    use posecast::eval;
+    let data = fixture();
+    for sub in [1, 2] {
+        write_fixture(data.path(), 5, "walking", sub, 400);
+    }
+    let options17 = |out: &Path| {
+        let mut o = options(data.path(), out);
+        o.dataset = &H36M17;
+        o
+    };
+    let (a_dir, b_dir) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    // A: 3 steps, stop, resume for 3 more. B: 6 steps at once.
+    let mut a = options17(a_dir.path());
+    a.max_samples = Some(24);
+    train(&a, Arc::new(AtomicBool::new(false))).unwrap();
+    let mut a2 = options17(a_dir.path());
+    a2.resume = Some(a.checkpoint.clone());
+    a2.max_samples = Some(24);
+    train(&a2, Arc::new(AtomicBool::new(false))).unwrap();
+    let mut b = options17(b_dir.path());
+    b.max_samples = Some(48);
+    train(&b, Arc::new(AtomicBool::new(false))).unwrap();
+    let (ca, cb) = (load_checkpoint(&a.checkpoint).unwrap(), load_checkpoint(&b.checkpoint).unwrap());
+    assert_eq!(ca.weights.config.nodes, 42);
+    assert_eq!((ca.state.step, ca.state.position, ca.state.samples_seen), (cb.state.step, cb.state.position, cb.state.samples_seen));
+    assert_eq!(ca.state.step, 6);
+    for ((n, _, x), (_, _, y)) in ca.weights.named_tensors().iter().zip(cb.weights.named_tensors().iter()) {
+        assert_eq!(x, y, "{n} differs between the resumed and the uninterrupted run");
+    }
+    assert_eq!((ca.adam_m, ca.adam_v, ca.adam_step), (cb.adam_m, cb.adam_v, cb.adam_step), "Adam's state");
+    // A 22-joint checkpoint cannot continue as a 17-joint run, nor the other way round.
+    let mut wrong = options(data.path(), a_dir.path());
+    wrong.resume = Some(a.checkpoint.clone());
+    let e = train(&wrong, Arc::new(AtomicBool::new(false))).unwrap_err().to_string();
+    assert!(e.contains("skeleton `h36m-17`") && e.contains("asks for skeleton `h36m`"), "{e}");
+
+    // A whole epoch with the per-epoch test: the export and the log.
+    let out = tempfile::tempdir().unwrap();
+    let mut o = options17(out.path());
+    o.test_each_epoch = true;
+    train(&o, Arc::new(AtomicBool::new(false))).unwrap();
+    let exported = ModelWeights::load(&o.out).unwrap();
+    assert_eq!(exported.config.skeleton, &H36M17);
+    assert_eq!(exported.config.name, "tim-h36m17-10-10");
+    assert_eq!(exported.metadata.get("skeleton").map(String::as_str), Some("h36m-17"));
+    assert!(exported.metadata["dataset"].contains("h36m-17"), "{}", exported.metadata["dataset"]);
+    assert!(exported.metadata["train_recordings"].contains("S1/walking_1"));
+    let cpu = CpuBackend::new(&exported);
+    let report = eval::evaluate(&cpu, data.path(), posecast::data::Protocol::Standard, &["walking"]).unwrap();
+    assert_eq!((report.scored, report.horizons_ms.as_slice()), ("h36m-17", &[80, 160, 320, 400][..]));
+    let log = std::fs::read_to_string(&o.log_csv).unwrap();
+    let row: Vec<f64> = log.lines().nth(1).unwrap().split(',').skip(6).map(|v| v.parse().unwrap()).collect();
+    assert_eq!(row, report.action("walking").unwrap(), "{log}");
+    // A 17-joint model is scored on its 17 joints only.
+    let all32 = eval::evaluate_on(&cpu, data.path(), posecast::data::Protocol::Standard, &["walking"], Some(posecast::forecast::Layout::Joints32));
+    assert!(all32.unwrap_err().to_string().contains("cannot be scored on the joints of h36m-32"));
+    // It serves 51-value frames.
+    let frames: Vec<Vec<f64>> = (0..10).map(|i| (0..51).map(|k| ((i + k) as f64 * 0.2).cos() * 300.0).collect()).collect();
+    let body = serde_json::json!({"frames": frames}).to_string();
+    let p = posecast::forecast::parse_request(body.as_bytes(), cpu.config(), 4).unwrap();
+    let r = posecast::forecast::forecast(&cpu, &p).unwrap();
+    let f = r.frames.unwrap();
+    assert_eq!((f.len(), f[0].len(), r.model.as_str()), (10, 51, "tim-h36m17-10-10"));
+    assert!(f.iter().flatten().all(|v| v.is_finite()));
 }
 
 #[test]

@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use posecast::config::TimLayout;
 use posecast::train::{train, EngineKind, TrainOptions};
 
@@ -21,6 +21,12 @@ pub struct TrainArgs {
     /// Train on Human3.6M (S1, S6-S9; validation S11) or CMU-Mocap (its train split, 8 actions).
     #[arg(long, value_enum, default_value = "h36m")]
     dataset: DatasetArg,
+    /// The joints a Human3.6M model forecasts: `h36m-22` (the paper's model: 22 joints, 66
+    /// graph nodes; serves 66- and 96-value frames) or `h36m-17` (the 17 joints of 3D pose
+    /// estimators, 14 of them predicted, 42 nodes; serves 51-value frames). The same data,
+    /// windows, recipe and validation; the per-epoch test scores the model's own joints.
+    #[arg(long, value_enum)]
+    layout: Option<ModelLayout>,
     /// TIM bank layout of the paper's ablation: subsequence lengths `5-10` (the paper's model)
     /// or `5-10-15` (needs `--input-n 15`); kernels grow with the length unless
     /// `--constant-kernels`.
@@ -88,6 +94,15 @@ pub struct TrainArgs {
     allow_test_duplicates: bool,
 }
 
+/// `--layout`: which joints a Human3.6M model forecasts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModelLayout {
+    #[value(name = "h36m-22")]
+    H36m22,
+    #[value(name = "h36m-17")]
+    H36m17,
+}
+
 /// `--batch`: at least 2 sequences (the batch statistics of BatchNorm need two).
 fn parse_batch(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
@@ -113,9 +128,13 @@ fn parse_minutes(s: &str) -> Result<Duration, String> {
 
 impl TrainArgs {
     fn options(self) -> Result<TrainOptions> {
-        let mut opts = match self.dataset {
-            DatasetArg::H36m => TrainOptions::paper(self.data, self.input_n, self.output_n, self.out),
-            DatasetArg::Cmu => TrainOptions::paper_cmu(self.data, self.input_n, self.output_n, self.out),
+        let mut opts = match (self.dataset, self.layout) {
+            (DatasetArg::H36m, None | Some(ModelLayout::H36m22)) => TrainOptions::paper(self.data, self.input_n, self.output_n, self.out),
+            (DatasetArg::H36m, Some(ModelLayout::H36m17)) => TrainOptions::paper_h36m17(self.data, self.input_n, self.output_n, self.out),
+            (DatasetArg::Cmu, None) => TrainOptions::paper_cmu(self.data, self.input_n, self.output_n, self.out),
+            (DatasetArg::Cmu, Some(_)) => {
+                bail!("--layout picks the joints of a Human3.6M model; a CMU-Mocap model forecasts its own 25 joints (leave --layout out)")
+            }
         };
         opts.tim = TimLayout::parse(&self.tim, self.constant_kernels)?;
         opts.epochs = self.epochs;
@@ -177,6 +196,28 @@ pub fn run(args: TrainArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn options_of(extra: &[&str]) -> Result<TrainOptions> {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: TrainArgs,
+        }
+        let argv = ["train", "--data", "d", "--out", "m.safetensors"].into_iter().chain(extra.iter().copied());
+        <Cli as clap::Parser>::try_parse_from(argv)?.args.options()
+    }
+
+    #[test]
+    fn layout_picks_the_joints_of_a_human36m_model_only() {
+        assert_eq!(options_of(&[]).unwrap().dataset.name, "h36m");
+        assert_eq!(options_of(&["--layout", "h36m-22"]).unwrap().dataset.name, "h36m");
+        let o = options_of(&["--layout", "h36m-17"]).unwrap();
+        assert_eq!((o.dataset.name, o.model_config().nodes, o.model_config().name.as_str()), ("h36m-17", 42, "tim-h36m17-10-25"));
+        assert_eq!(options_of(&["--dataset", "cmu"]).unwrap().dataset.name, "cmu");
+        let e = options_of(&["--dataset", "cmu", "--layout", "h36m-17"]).unwrap_err().to_string();
+        assert!(e.contains("--layout") && e.contains("CMU-Mocap"), "{e}");
+        assert!(options_of(&["--layout", "h36m-32"]).is_err());
+    }
 
     #[test]
     fn a_batch_holds_two_sequences_or_more() {

@@ -6,6 +6,14 @@
 //! last; the per-epoch test is the CMU protocol. `tim` picks the bank layout of the paper's
 //! ablation ([`crate::config::TIM_LAYOUTS`]); the export's metadata names it.
 //!
+//! `dataset` may also be [`H36M17`] (`posecast train --layout h36m-17`): the same Human3.6M
+//! recordings, windows, recipe, audit and validation split, for a model of the 14 moving joints
+//! of the 17 a 3D pose estimator gives (42 graph nodes; the loss and the validation error
+//! average over those 14 as the 22-joint run's average over its 22). Its per-epoch test and
+//! the log's columns are the standard protocol scored over the 17 joints
+//! ([`crate::eval::evaluate`] follows the model's skeleton), and the export's `skeleton` is
+//! `h36m-17`.
+//!
 //! Adam at 5e-4, multiplied by 0.96 every 2 epochs; gradient norm clipped to 1; dropout 0.5;
 //! batch 16; loss = mean 3-D distance over the 22 joints and all frames (the observed ones are
 //! reconstructed too); training windows from S1, S6, S7, S8, S9; validation on S11 after
@@ -41,7 +49,7 @@ use crate::cpu::CpuBackend;
 use crate::data::audit::{self, AuditReport, RecordingRef, TestLeak};
 use crate::data::cmu;
 use crate::data::h36m::{frames_at_25fps, recording_name, TRAIN_SUBJECTS, VALIDATION_SUBJECTS};
-use crate::data::skeleton::{Skeleton, CMU, H36M};
+use crate::data::skeleton::{Skeleton, CMU, H36M, H36M17};
 use crate::data::{Dataset, Protocol, ACTIONS};
 use crate::eval;
 use crate::weights::{write_atomically, ModelWeights};
@@ -236,6 +244,11 @@ impl TrainOptions {
         }
     }
 
+    /// The paper's recipe on Human3.6M for the H36M-17 model (14 predicted joints).
+    pub fn paper_h36m17(data: PathBuf, input_n: usize, output_n: usize, out: PathBuf) -> Self {
+        TrainOptions { dataset: &H36M17, ..Self::paper(data, input_n, output_n, out) }
+    }
+
     /// The paper's recipe on CMU-Mocap: the 8 actions, no validation subjects.
     pub fn paper_cmu(data: PathBuf, input_n: usize, output_n: usize, out: PathBuf) -> Self {
         TrainOptions {
@@ -408,8 +421,8 @@ pub fn make_batch(ds: &Dataset, ids: &[u32], config: &ModelConfig) -> (Vec<f32>,
     (input, target)
 }
 
-/// Mean 3-D error over all frames and windows of a dataset, in eval mode (the reference's
-/// validation number), through the CPU backend.
+/// Mean 3-D error over all frames and windows of a dataset and the model's predicted joints, in
+/// eval mode (the reference's validation number), through the CPU backend.
 pub fn validation_error(weights: &ModelWeights, ds: &Dataset) -> Result<f64> {
     use crate::backend::Backend;
     let cpu = CpuBackend::new(weights);
@@ -527,9 +540,12 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
         (cmu::training_set(&opts.data, &opts.actions, seq_len, &exclude)?, Dataset::default())
     } else {
         tracing::info!("loading training data (S{:?}) from {}", opts.train_subjects, opts.data.display());
+        // The recordings' 32 joints, as windows of the run's skeleton (22 or 14 predicted).
         (
-            Dataset::all_windows_except(&opts.data, &opts.train_subjects, &opts.actions, seq_len, &exclude)?,
-            Dataset::all_windows_except(&opts.data, &opts.validation_subjects, &opts.actions, seq_len, &exclude)?,
+            Dataset::all_windows_except(&opts.data, &opts.train_subjects, &opts.actions, seq_len, &exclude)?
+                .with_skeleton(opts.dataset)?,
+            Dataset::all_windows_except(&opts.data, &opts.validation_subjects, &opts.actions, seq_len, &exclude)?
+                .with_skeleton(opts.dataset)?,
         )
     };
     if train_set.is_empty() {
@@ -548,10 +564,11 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
             }
             if c.banks != config.banks || c.skeleton != config.skeleton {
                 bail!(
-                    "checkpoint is a {} model with TIM {:?}; this run asks for {} with TIM {}",
+                    "checkpoint is a {} model (skeleton `{}`) with TIM {:?}; this run asks for skeleton `{}` with TIM {}",
                     c.skeleton.dataset,
+                    c.skeleton.name,
                     c.tim_layout().map(|l| l.name()),
-                    config.skeleton.dataset,
+                    config.skeleton.name,
                     opts.tim.name()
                 );
             }
@@ -747,7 +764,8 @@ pub fn export(
     let dataset = if opts.is_cmu() {
         format!("CMU-Mocap (train split of Li et al. 2018: {})", opts.actions.join(", "))
     } else {
-        format!("Human3.6M ({} train; {} validation)", subjects(&opts.train_subjects), subjects(&opts.validation_subjects))
+        let joints = if std::ptr::eq(opts.dataset, &H36M17) { ", its 17 pose-estimator joints (h36m-17)" } else { "" };
+        format!("Human3.6M{joints} ({} train; {} validation)", subjects(&opts.train_subjects), subjects(&opts.validation_subjects))
     };
     m.insert("dataset".into(), dataset);
     m.insert("epochs".into(), format!("{:.3}", state.samples_seen as f64 / train_windows.max(1) as f64));
