@@ -12,11 +12,22 @@
 //!   hips and spine) and retargeted to the reference bones. [`Restore`] keeps what the response
 //!   needs to undo it: the caller's bone lengths, the root's placement and velocity (its
 //!   forecast, [`crate::pose::root`]), the caller's clock and axes.
+//!
+//! Which layouts a model serves is [`check_layout`]'s answer alone: a model's skeleton's
+//! `model_layout` and `full_layout` ([`crate::data::skeleton`]). The 22-joint Human3.6M model
+//! takes `h36m-22` and `h36m-32`, a CMU-Mocap model `cmu-25` and `cmu-38`, an H36M-17 model
+//! (14 predicted joints) `h36m-17` only: it answers in 17-joint frames, its 3 fixed joints
+//! (pelvis, hips) placed where the reference skeleton has them in the root frame, and it does
+//! not take 32-joint frames, so that every answer keeps the layout its request came in (a
+//! 32-joint request needs the 22-joint model). For world-frame H36M-17 frames the root's
+//! rotation is the least-squares fit of [`crate::pose::canonical`] and its translation the
+//! observed pelvis ([`fit_root_at_pelvis`]), so the model sees the pelvis at the origin as in
+//! training and a larger skeleton is scaled about it.
 
 use serde::{Deserialize, Serialize};
 
 use crate::pose::axes::{Axes, Units, Up};
-use crate::pose::canonical::{fit_root, RootPose};
+use crate::pose::canonical::{fit_root, fit_root_at_pelvis, RootPose};
 use crate::pose::resample::{self, TimingError};
 use crate::pose::retarget::{self, Bone};
 use crate::pose::root::{self as root_motion, RootVelocity};
@@ -24,9 +35,8 @@ use crate::pose::Point;
 
 use crate::backend::{Backend, BackendError};
 use crate::config::ModelConfig;
-use crate::data::skeleton::Skeleton;
-
 pub use crate::pose::layout::Layout;
+use crate::pose::layout::LAYOUTS;
 
 /// One frame as sent: numbers, or `null` in place of a missing joint's three numbers.
 pub type RawFrame = Vec<Option<f64>>;
@@ -88,9 +98,6 @@ impl Coordinates {
         Axes { units: self.units, up: self.up }
     }
 }
-
-/// Why a layout's frames cannot be served by this model.
-const H36M17_MODEL: &str = "tim-h36m17-10-25";
 
 /// Why a request cannot be served. Each maps to one HTTP status in the server.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -286,12 +293,12 @@ pub fn check_model(config: &ModelConfig) -> Result<(), String> {
     Ok(())
 }
 
-/// The model a layout of another skeleton needs, named for the error.
-fn model_for(skeleton: &Skeleton) -> &'static str {
-    if skeleton.name == "cmu" {
-        "tim-cmu-10-25"
-    } else {
-        "tim-h36m-10-25"
+/// The model a layout needs, named for the error.
+fn model_for(layout: Layout) -> &'static str {
+    match layout {
+        Layout::H36m17 => "tim-h36m17-10-25",
+        Layout::Joints22 | Layout::Joints32 => "tim-h36m-10-25",
+        Layout::Cmu25 | Layout::Cmu38 => "tim-cmu-10-25",
     }
 }
 
@@ -356,16 +363,20 @@ pub fn check_options(req: &ForecastRequest, config: &ModelConfig) -> Result<Requ
     Ok(RequestOptions { horizon_frames, output_fps, output_times_ms })
 }
 
-/// Whether this server has a model for frames of `layout`.
+/// Whether the model serves frames of `layout` (Ok) or not (`layout_needs_model`, naming the
+/// model that would): its skeleton's model and full layouts, see the module docs. The one
+/// place that decides it: [`prepare`], the stream and the server's choice of a model ask here.
 pub fn check_layout(layout: Layout, config: &ModelConfig) -> Result<(), RequestError> {
-    if layout == Layout::H36m17 {
-        return Err(layout_needs_model(layout, config));
+    let s = config.skeleton;
+    if layout.name() == s.model_layout || layout.name() == s.full_layout {
+        return Ok(());
     }
-    Ok(())
+    Err(RequestError::LayoutNeedsModel { layout: layout.name(), needed: model_for(layout), model: config.name.clone() })
 }
 
-fn layout_needs_model(layout: Layout, config: &ModelConfig) -> RequestError {
-    RequestError::LayoutNeedsModel { layout: layout.name(), needed: H36M17_MODEL, model: config.name.clone() }
+/// Every layout the model serves, in [`LAYOUTS`] order (for `/v1/models`).
+pub fn served_layouts(config: &ModelConfig) -> Vec<Layout> {
+    LAYOUTS.into_iter().filter(|l| check_layout(*l, config).is_ok()).collect()
 }
 
 /// Check one frame on its own (its width against `layout`, or a layout from its width; its
@@ -433,13 +444,7 @@ pub fn prepare(mut req: ForecastRequest, config: &ModelConfig, max_sequences: us
             }
         }
         let (layout, points, has_null) = decode(si, frames, req.layout)?;
-        if layout.skeleton() != config.skeleton {
-            let needed = model_for(layout.skeleton());
-            return Err(RequestError::LayoutNeedsModel { layout: layout.name(), needed, model: config.name.clone() });
-        }
-        if layout == Layout::H36m17 {
-            return Err(layout_needs_model(layout, config));
-        }
+        check_layout(layout, config)?;
         let seq = if extended || has_null {
             let times = match times {
                 Some(t) => t.to_vec(),
@@ -448,7 +453,7 @@ pub fn prepare(mut req: ForecastRequest, config: &ModelConfig, max_sequences: us
             prepare_extended(si, layout, &points, &times, coordinates, config)?
         } else {
             let observed = &points[points.len() - n_in..];
-            let model_input = model_input(layout, observed, n_in, config);
+            let model_input = model_input(layout, observed, n_in, config)?;
             let last_frame = observed[n_in - 1].iter().flat_map(|p| p.map(|v| v.unwrap_or(0.0) as f32)).collect();
             SequenceInput { layout, model_input, last_frame, restore: None }
         };
@@ -506,23 +511,35 @@ fn decode(si: usize, frames: &[RawFrame], declared: Option<Layout>) -> Result<(L
     Ok((layout, out, has_null))
 }
 
-/// The model's input, (nodes, input_n), from `n_in` frames of a model or full layout of the
-/// model's skeleton (22 or 32 Human3.6M joints, 25 or 38 CMU ones).
-fn model_input<F: AsRef<[P]>, P: Copy>(layout: Layout, observed: &[F], n_in: usize, config: &ModelConfig) -> Vec<f32>
+/// Where each of the model's predicted joints sits in a frame of `layout` (a layout the model
+/// serves: [`check_layout`]).
+fn predicted_in(layout: Layout, config: &ModelConfig) -> Result<Vec<usize>, RequestError> {
+    check_layout(layout, config)?;
+    config
+        .skeleton
+        .predicted
+        .iter()
+        .map(|&j| layout.index_of(j))
+        .collect::<Option<Vec<usize>>>()
+        .ok_or_else(|| RequestError::LayoutNeedsModel { layout: layout.name(), needed: model_for(layout), model: config.name.clone() })
+}
+
+/// The model's input, (nodes, input_n), from `n_in` frames of a layout the model serves (22 or
+/// 32 Human3.6M joints, H36M-17's 17, 25 or 38 CMU ones).
+fn model_input<F: AsRef<[P]>, P: Copy>(layout: Layout, observed: &[F], n_in: usize, config: &ModelConfig) -> Result<Vec<f32>, RequestError>
 where
     JointValue: From<P>,
 {
     let nodes = config.nodes;
-    let predicted = config.skeleton.predicted;
+    let index = predicted_in(layout, config)?;
     let mut input = vec![0f32; nodes * n_in];
     for (t, frame) in observed.iter().enumerate() {
         let frame = frame.as_ref();
         for node in 0..nodes {
-            let joint = if layout.is_full() { predicted[node / 3] } else { node / 3 };
-            input[node * n_in + t] = JointValue::from(frame[joint]).0[node % 3] as f32;
+            input[node * n_in + t] = JointValue::from(frame[index[node / 3]]).0[node % 3] as f32;
         }
     }
-    input
+    Ok(input)
 }
 
 /// A joint's three values, from a decoded (all present) or a converted frame.
@@ -603,8 +620,10 @@ fn prepare_extended(
             })?;
             let mut poses = Vec::with_capacity(n_in);
             let mut canonical = Vec::with_capacity(n_in);
+            // H36M-17: the observed pelvis is the root (see the module docs); 32 joints: exact.
+            let fit = if layout == Layout::H36m17 { fit_root_at_pelvis } else { fit_root };
             for (k, frame) in observed.iter().enumerate() {
-                let pose = fit_root(frame, layout).map_err(|e| RequestError::Pose {
+                let pose = fit(frame, layout).map_err(|e| RequestError::Pose {
                     sequence: si,
                     frame: caller_frame(model_times[k]),
                     reason: e.to_string(),
@@ -619,7 +638,7 @@ fn prepare_extended(
             (model_frames, Some(WorldRestore { bones, own_lengths, last: poses[n_in - 1], velocity }))
         }
     };
-    let model_input = model_input(layout, &model_frames, n_in, config);
+    let model_input = model_input(layout, &model_frames, n_in, config)?;
     let last_frame = model_frames[n_in - 1].iter().flat_map(|p| p.map(|v| v as f32)).collect();
     Ok(SequenceInput { layout, model_input, last_frame, restore: Some(Restore { axes, last_observed, world }) })
 }
@@ -686,7 +705,19 @@ fn model_frames(s: &SequenceInput, config: &ModelConfig, out: &[f32], horizon_fr
         .map(|h| {
             let frame = n_in + h;
             let model_frame = (0..config.nodes).map(|node| out[node * t + frame]);
-            if s.layout.is_full() {
+            if s.layout == Layout::H36m17 {
+                // Each joint the model's, or, for the fixed ones, where the reference skeleton
+                // has it in the root frame.
+                let skeleton = config.skeleton;
+                s.layout
+                    .joints()
+                    .iter()
+                    .flat_map(|&j| match skeleton.predicted.iter().position(|&p| p == j) {
+                        Some(k) => [0, 1, 2].map(|a| out[(3 * k + a) * t + frame]),
+                        None => skeleton.rest_position(j).map(|v| v as f32),
+                    })
+                    .collect()
+            } else if s.layout.is_full() {
                 // Joints the model does not predict keep the last observed frame's place
                 // (fixed ones) or take their source's (duplicates).
                 let skeleton = config.skeleton;

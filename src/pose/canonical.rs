@@ -78,6 +78,19 @@ pub fn fit_root(frame: &[Point], layout: Layout) -> Result<RootPose, CanonicalEr
     Ok(RootPose { rotation, translation })
 }
 
+/// [`fit_root`]'s rotation with the translation put at the observed root (joint 0), for
+/// layouts that hold it: the frame in this root frame has its root exactly at the origin, as
+/// every training frame has, and scaling the person about the root leaves the rotation and
+/// the root in place. For frames the forward kinematics made the two fits agree (the least
+/// squares are exact); for H36M-17 frames they differ by the fit's residual at the anchors'
+/// centroid (a few mm).
+pub fn fit_root_at_pelvis(frame: &[Point], layout: Layout) -> Result<RootPose, CanonicalError> {
+    let mut pose = fit_root(frame, layout)?;
+    let root = layout.index_of(0).ok_or(CanonicalError::NoAnchors(layout.name()))?;
+    pose.translation = v(frame[root]);
+    Ok(pose)
+}
+
 impl RootPose {
     pub fn identity() -> Self {
         RootPose { rotation: Matrix3::identity(), translation: Vector3::zeros() }
@@ -128,6 +141,11 @@ mod tests {
         let world17: Vec<Point> = Layout::H36m17.joints().iter().map(|&j| world[j]).collect();
         let fit17 = fit_root(&world17, Layout::H36m17).unwrap();
         assert!((fit17.translation - pose.translation).norm() < 50.0);
+        // Pinned at the pelvis: the same rotation, the root's own place.
+        let pinned = fit_root_at_pelvis(&world17, Layout::H36m17).unwrap();
+        assert_eq!(pinned.rotation, fit17.rotation);
+        assert!((pinned.translation - pose.translation).norm() < 1e-9);
+        assert!(fit_root_at_pelvis(&world[..22], Layout::Joints22).is_err());
         assert!(matches!(fit_root(&world[..22], Layout::Joints22), Err(CanonicalError::NoAnchors(_))));
         assert_eq!(fit_root(&vec![[5.0; 3]; JOINTS], Layout::Joints32), Err(CanonicalError::Degenerate));
     }

@@ -1,0 +1,305 @@
+//! The H36M-17 model (issue 24): which model serves which layout, 51-value frames in and out on
+//! a 17-joint model (random weights: the geometry is what is checked, not the forecast's
+//! quality), the invariance of the extended request for this layout, and one HTTP round trip
+//! with a real pose-estimator window read from `../shared/fixtures/pose-estimators/` at test
+//! time (never copied into the repository).
+
+mod common;
+
+use std::sync::OnceLock;
+
+use common::TestServer;
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use posecast::backend::Backend;
+use posecast::config::ModelConfig;
+use posecast::data::h36m::load_sequence;
+use posecast::data::skeleton::{H36M17, H36M17_JOINTS, H36M17_PREDICTED_JOINTS};
+use posecast::forecast::{check_layout, forecast, parse_request, served_layouts, ForecastResponse, Layout};
+use posecast::pose::canonical::fit_root;
+use posecast::server::ServerOptions;
+use posecast::{CpuBackend, ModelWeights};
+use serde_json::{json, Value};
+
+type Frames = Vec<Vec<f64>>;
+
+fn weights17() -> &'static ModelWeights {
+    static W: OnceLock<ModelWeights> = OnceLock::new();
+    W.get_or_init(|| ModelWeights::random(&ModelConfig::paper_for(&H36M17, 10, 25), 17))
+}
+
+fn model17() -> CpuBackend {
+    CpuBackend::new(weights17())
+}
+
+fn run(m: &CpuBackend, req: &Value) -> ForecastResponse {
+    let p = parse_request(req.to_string().as_bytes(), m.config(), 8).unwrap_or_else(|e| panic!("{e}"));
+    forecast(m, &p).unwrap()
+}
+
+fn err(m: &CpuBackend, req: Value) -> (String, String) {
+    let e = parse_request(req.to_string().as_bytes(), m.config(), 8).unwrap_err();
+    (e.code().to_string(), e.to_string())
+}
+
+/// S5 walking_1 at 25 fps, root frame, the 17 joints (mm): frames `start..start + n`.
+fn s5_walking17(start: usize, n: usize) -> Option<Frames> {
+    let sh = common::shared()?;
+    let seq = load_sequence(&sh.join("data/h36m"), 5, "walking", 1).unwrap().expect("S5 walking_1 is in ../shared");
+    Some(
+        (start..start + n)
+            .map(|i| H36M17_JOINTS.iter().flat_map(|&j| seq.frame(i)[3 * j..3 * j + 3].iter().map(|v| *v as f64)).collect())
+            .collect(),
+    )
+}
+
+fn rigid(f: &[f64], q: &Matrix3<f64>, d: Vector3<f64>, s: f64) -> Vec<f64> {
+    f.chunks(3)
+        .flat_map(|p| {
+            let v = q * (Vector3::new(p[0], p[1], p[2]) * s) + d;
+            [v.x, v.y, v.z]
+        })
+        .collect()
+}
+
+fn to64(frames: &[Vec<f32>]) -> Frames {
+    frames.iter().map(|f| f.iter().map(|v| *v as f64).collect()).collect()
+}
+
+fn max_diff(a: &[Vec<f32>], b: &[Vec<f64>]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).flat_map(|(x, y)| x.iter().zip(y).map(|(u, v)| (*u as f64 - v).abs())).fold(0.0, f64::max)
+}
+
+fn world() -> Value {
+    json!({"frame": "world"})
+}
+
+#[test]
+fn each_layout_is_served_by_its_own_model_and_the_others_name_it() {
+    let h36m = ModelConfig::paper(10, 25);
+    let cmu = ModelConfig::paper_for(&posecast::data::skeleton::CMU, 10, 25);
+    let c17 = weights17().config.clone();
+    assert_eq!((c17.name.as_str(), c17.nodes), ("tim-h36m17-10-25", 42));
+    assert!(posecast::forecast::check_model(&c17).is_ok());
+    assert_eq!(served_layouts(&h36m), [Layout::Joints22, Layout::Joints32]);
+    assert_eq!(served_layouts(&c17), [Layout::H36m17]);
+    assert_eq!(served_layouts(&cmu), [Layout::Cmu25, Layout::Cmu38]);
+    for (layout, config, needed) in [
+        (Layout::H36m17, &h36m, "tim-h36m17-10-25"),
+        (Layout::H36m17, &cmu, "tim-h36m17-10-25"),
+        (Layout::Joints22, &c17, "tim-h36m-10-25"),
+        (Layout::Joints32, &c17, "tim-h36m-10-25"),
+        (Layout::Cmu38, &c17, "tim-cmu-10-25"),
+    ] {
+        let e = check_layout(layout, config).unwrap_err();
+        assert_eq!(e.code(), "layout_needs_model");
+        let msg = e.to_string();
+        assert!(msg.contains(needed) && msg.contains(layout.name()) && msg.contains(&config.name), "{msg}");
+    }
+    // Through a request: 66 and 96 values on the 17-joint model, 51 on the 22-joint one.
+    let m = model17();
+    for width in [66, 96] {
+        let (code, msg) = err(&m, json!({"frames": vec![vec![1.0; width]; 10]}));
+        assert_eq!(code, "layout_needs_model", "{msg}");
+        assert!(msg.contains("tim-h36m-10-25"), "{msg}");
+    }
+    let m22 = CpuBackend::new(&ModelWeights::random(&h36m, 3));
+    let (code, msg) = err(&m22, json!({"frames": vec![vec![1.0; 51]; 10]}));
+    assert_eq!((code.as_str(), msg.contains("tim-h36m17-10-25")), ("layout_needs_model", true), "{msg}");
+    // The weights name their skeleton and load back as the 17-joint model.
+    let bytes = weights17().to_safetensors_with(0, &[], Default::default()).unwrap();
+    let back = ModelWeights::from_bytes_with(&bytes, &|_| false).unwrap();
+    assert_eq!(back.metadata.get("skeleton").map(String::as_str), Some("h36m-17"));
+    assert_eq!(back.config.skeleton, &H36M17);
+}
+
+#[test]
+fn root_frame_51_value_frames_feed_the_14_joints_and_come_back_as_17() {
+    let m = model17();
+    let c = m.config().clone();
+    let frames: Frames = (0..12).map(|i| (0..51).map(|k| ((i * 51 + k) as f64 * 0.31).sin() * 400.0).collect()).collect();
+    let p = parse_request(json!({"frames": frames}).to_string().as_bytes(), &c, 8).unwrap();
+    let input = &p.sequences[0].model_input;
+    // Node 3k + a is the k-th predicted joint's axis a, from the last 10 frames.
+    for (k, &j) in H36M17_PREDICTED_JOINTS.iter().enumerate() {
+        let i = Layout::H36m17.index_of(j).unwrap();
+        for a in 0..3 {
+            for t in 0..10 {
+                assert_eq!(input[(3 * k + a) * 10 + t], frames[2 + t][3 * i + a] as f32, "joint {j} axis {a} frame {t}");
+            }
+        }
+    }
+    let r = run(&m, &json!({"frames": frames, "horizon_ms": 400}));
+    assert_eq!(r.layout, Some(Layout::H36m17));
+    let out = m.forward(input, 1).unwrap();
+    let got = r.frames.unwrap();
+    assert_eq!((got.len(), got[0].len()), (10, 51));
+    for (h, frame) in got.iter().enumerate() {
+        for (i, &j) in H36M17_JOINTS.iter().enumerate() {
+            let want: [f32; 3] = match H36M17_PREDICTED_JOINTS.iter().position(|&p| p == j) {
+                Some(k) => [0, 1, 2].map(|a| out[(3 * k + a) * 35 + 10 + h]),
+                // The pelvis and hips: where the reference skeleton has them.
+                None => H36M17.rest_position(j).map(|v| v as f32),
+            };
+            assert_eq!(&frame[3 * i..3 * i + 3], &want, "frame {h}, joint {j}");
+        }
+    }
+    assert_eq!(&got[0][3..6], &[-132.948591f32, 0.0, 0.0]);
+    // A joint missing in two frames is filled over time: the same as sending it interpolated.
+    let mut with_nulls: Vec<Vec<Value>> = frames.iter().map(|f| f.iter().map(|v| json!(v)).collect()).collect();
+    let mut filled = frames.clone();
+    let j = 13; // the left wrist
+    for t in [6usize, 7] {
+        let w = (t - 5) as f64 / 3.0;
+        for a in 0..3 {
+            filled[t][3 * j + a] = frames[5][3 * j + a] + (frames[8][3 * j + a] - frames[5][3 * j + a]) * w;
+        }
+        with_nulls[t].splice(3 * j..3 * j + 3, [Value::Null]);
+    }
+    let a = run(&m, &json!({"frames": with_nulls}));
+    let b = run(&m, &json!({"frames": filled}));
+    assert!(max_diff(a.frames.as_ref().unwrap(), &to64(b.frames.as_ref().unwrap())) < 1e-3);
+}
+
+/// The S5 window as a world-frame request at the identity placement: what every transformed
+/// request must give back transformed.
+#[test]
+fn world_frame_17_joint_windows_placed_anywhere_get_the_same_forecast_placed_the_same_way() {
+    let Some(window) = s5_walking17(1127, 10) else { return };
+    let m = model17();
+    let base = run(&m, &json!({"frames": window, "coordinates": world()}));
+    let base_frames = to64(base.frames.as_ref().unwrap());
+    assert_eq!(base_frames[0].len(), 51);
+    let rotations = [
+        (Vector3::x(), 0.7, Vector3::new(0.0, -700.0, 4200.0)),
+        (Vector3::y(), -2.4, Vector3::new(1500.0, -700.0, 3300.0)),
+        (Vector3::z(), 3.0, Vector3::new(3000.0, -700.0, 2400.0)),
+        (Vector3::new(1.0, -2.0, 0.5).normalize(), 1.3, Vector3::new(4500.0, -700.0, 1500.0)),
+    ];
+    let mut worst = 0f64;
+    for (axis, angle, d) in rotations {
+        let q = *Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle).matrix();
+        for scale in [1.0, 0.9, 1.1] {
+            let placed: Frames = window.iter().map(|f| rigid(f, &q, d, scale)).collect();
+            let r = run(&m, &json!({"frames": placed, "coordinates": world()}));
+            let want: Frames = base_frames.iter().map(|f| rigid(f, &q, d, scale)).collect();
+            let diff = max_diff(r.frames.as_ref().unwrap(), &want);
+            worst = worst.max(diff);
+            assert!(diff < 0.5, "rotation {angle} about {axis:?}, scale {scale}: {diff} mm");
+            for p in r.root.as_ref().unwrap() {
+                assert!((Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - d).norm() < 0.01, "the root stays where it was placed");
+            }
+        }
+    }
+    // Metres, y down (the caller's axes x, -y, -z of posecast's).
+    let flip = Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0);
+    let caller: Frames = window.iter().map(|f| rigid(f, &flip, Vector3::new(0.2, 1.1, 3.5), 0.001)).collect();
+    let r = run(&m, &json!({"frames": caller, "coordinates": {"frame": "world", "units": "m", "up": "-y"}}));
+    let want: Frames = base_frames.iter().map(|f| rigid(f, &flip, Vector3::new(0.2, 1.1, 3.5), 0.001)).collect();
+    let diff = max_diff(r.frames.as_ref().unwrap(), &want) * 1000.0;
+    worst = worst.max(diff);
+    assert!(diff < 0.5, "metres, y down: {diff} mm");
+    eprintln!("H36M-17 world-frame invariance: worst {worst:.2e} mm");
+    // How far the least-squares root fit of H36M-17 is from the true root frame: the spine
+    // joint 12 stands in for the rigid spine base 11, so a root-frame pose's fitted rotation is
+    // not the identity. Root-frame and world-frame requests of the same frames thus differ
+    // by this rotation (the model sees the pose tilted by it), not by anything placement does.
+    let angle = window
+        .iter()
+        .map(|f| {
+            let pts: Vec<[f64; 3]> = f.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+            Rotation3::from_matrix(&fit_root(&pts, Layout::H36m17).unwrap().rotation).angle().to_degrees()
+        })
+        .fold(0.0, f64::max);
+    eprintln!("H36M-17 root fit on root-frame S5 walking frames: up to {angle:.2} degrees from the identity");
+    assert!(angle < 10.0, "{angle} degrees");
+}
+
+#[test]
+fn a_17_joint_window_at_30_fps_is_resampled_to_the_models_clock() {
+    let Some(window) = s5_walking17(700, 12) else { return };
+    let m = model17();
+    // The 25 fps frames 700..712 interpolated at 30 fps over their last 440 ms.
+    let t25: Vec<f64> = (0..12).map(|i| 40.0 * i as f64).collect();
+    let lerp = |frames: &Frames, times: &[f64], t: f64| -> Vec<f64> {
+        let i = times.iter().rposition(|&x| x <= t + 1e-9).unwrap();
+        if i + 1 == times.len() {
+            return frames[i].clone();
+        }
+        let w = (t - times[i]) / (times[i + 1] - times[i]);
+        frames[i].iter().zip(&frames[i + 1]).map(|(a, b)| a + (b - a) * w).collect()
+    };
+    let end = t25[11];
+    let t30: Vec<f64> = (0..14).map(|i| end - (13 - i) as f64 * 1000.0 / 30.0).collect();
+    let at30: Frames = t30.iter().map(|&t| lerp(&window, &t25, t)).collect();
+    let r30 = run(&m, &json!({"frames": at30, "fps": 30, "coordinates": world()}));
+    // What the model must have seen: the 30 fps frames interpolated at its own 10 times.
+    let rel: Vec<f64> = t30.iter().map(|t| t - t30[0]).collect();
+    let seen: Frames = (0..10).map(|k| lerp(&at30, &rel, rel[13] - (9 - k) as f64 * 40.0)).collect();
+    let direct = run(&m, &json!({"frames": seen, "coordinates": world()}));
+    let diff = max_diff(r30.frames.as_ref().unwrap(), &to64(direct.frames.as_ref().unwrap()));
+    assert!(diff < 0.5, "30 fps against its 25 fps resampling: {diff} mm");
+    // Rotated and translated at 30 fps: the same forecast, placed the same way.
+    let q = *Rotation3::from_scaled_axis(Vector3::new(0.3, 1.9, -0.4)).matrix();
+    let d = Vector3::new(-800.0, 300.0, 2500.0);
+    let placed: Frames = at30.iter().map(|f| rigid(f, &q, d, 1.1)).collect();
+    let r = run(&m, &json!({"frames": placed, "fps": 30, "output_fps": 30, "coordinates": world()}));
+    let base = run(&m, &json!({"frames": at30, "fps": 30, "output_fps": 30, "coordinates": world()}));
+    let want: Frames = to64(base.frames.as_ref().unwrap()).iter().map(|f| rigid(f, &q, d, 1.1)).collect();
+    let diff = max_diff(r.frames.as_ref().unwrap(), &want);
+    assert!(diff < 0.5, "30 fps, rotated, translated, 1.1x: {diff} mm");
+    assert_eq!(r.times_ms.as_ref().unwrap().len(), 30);
+    // Too short a history at 30 fps names how many frames that rate needs.
+    let (code, msg) = err(&m, json!({"frames": at30[3..].to_vec(), "fps": 30}));
+    assert_eq!(code, "too_short_history");
+    assert!(msg.contains("12 frames"), "{msg}");
+}
+
+impl TestServer {
+    async fn post(&self, body: &Value) -> posecast::client::HttpResponse {
+        self.conn().await.post_json("/predict", &[], body.to_string()).await.unwrap()
+    }
+}
+
+/// MHFormer's output on a real video (metres, camera axes with y down, 17 joints) through an
+/// H36M-17 model over HTTP: the library's answer, in the caller's own axes, and the same
+/// window turned and moved gets the same forecast turned and moved.
+#[tokio::test]
+async fn a_pose_estimator_window_is_forecast_over_http() {
+    let Some(sh) = common::shared() else { return };
+    let path = sh.join("fixtures/pose-estimators/mhformer_sample_video_3d.json");
+    let fixture: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert_eq!(fixture["layout"], "h36m-17");
+    let window: Frames = serde_json::from_value(Value::Array(fixture["frames"].as_array().unwrap()[100..112].to_vec())).unwrap();
+    assert_eq!(window[0].len(), 51);
+    let coords = json!({"frame": "world", "units": "m", "up": "-y"});
+    let body = json!({"frames": window, "fps": 30, "output_fps": 30, "horizon_ms": 400, "coordinates": coords});
+    let server = TestServer::start(Box::new(model17()), None, ServerOptions::default(), true).await;
+    let r = server.post(&body).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    let m = model17();
+    let want = run(&m, &body);
+    assert_eq!(r.text(), serde_json::to_string(&want).unwrap());
+    let got: ForecastResponse = serde_json::from_slice(&r.body).unwrap();
+    let frames = got.frames.unwrap();
+    assert_eq!((frames.len(), frames[0].len()), (12, 51));
+    assert_eq!((got.layout, got.model.as_str()), (Some(Layout::H36m17), "tim-h36m17-10-25"));
+    assert_eq!(got.root.as_ref().map(Vec::len), Some(12));
+    // The same window turned about the camera's vertical and moved 2 m away.
+    let q = *Rotation3::from_axis_angle(&Vector3::y_axis(), 0.8).matrix();
+    let d = Vector3::new(0.5, 0.0, 2.0);
+    let placed: Frames = window.iter().map(|f| rigid(f, &q, d, 1.0)).collect();
+    let moved = server.post(&json!({"frames": placed, "fps": 30, "output_fps": 30, "horizon_ms": 400, "coordinates": coords})).await;
+    assert_eq!(moved.status, 200, "{}", moved.text());
+    let moved: ForecastResponse = serde_json::from_slice(&moved.body).unwrap();
+    let expect: Frames = to64(&frames).iter().map(|f| rigid(f, &q, d, 1.0)).collect();
+    let diff = max_diff(moved.frames.as_ref().unwrap(), &expect) * 1000.0;
+    assert!(diff < 0.5, "{diff} mm");
+    // 32-joint frames need the 22-joint model.
+    let r = server.post(&json!({"frames": vec![vec![0.5; 96]; 10]})).await;
+    assert_eq!(r.status, 422);
+    let e: Value = serde_json::from_slice(&r.body).unwrap();
+    assert_eq!(e["error"]["code"], "layout_needs_model");
+    assert!(e["error"]["message"].as_str().unwrap().contains("tim-h36m-10-25"), "{e}");
+    server.stop().await;
+}
