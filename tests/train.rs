@@ -211,7 +211,8 @@ fn an_h36m17_run_resumes_exactly_exports_the_17_joint_model_and_serves_it() {
     let row: Vec<f64> = log.lines().nth(1).unwrap().split(',').skip(6).map(|v| v.parse().unwrap()).collect();
     assert_eq!(row, report.action("walking").unwrap(), "{log}");
     // A 17-joint model is scored on its 17 joints only.
-    let all32 = eval::evaluate_on(&cpu, data.path(), posecast::data::Protocol::Standard, &["walking"], Some(posecast::forecast::Layout::Joints32));
+    let all32 =
+        eval::evaluate_on(&cpu, data.path(), posecast::data::Protocol::Standard, &["walking"], Some(posecast::forecast::Layout::Joints32));
     assert!(all32.unwrap_err().to_string().contains("cannot be scored on the joints of h36m-32"));
     // It serves 51-value frames.
     let frames: Vec<Vec<f64>> = (0..10).map(|i| (0..51).map(|k| ((i + k) as f64 * 0.2).cos() * 300.0).collect()).collect();

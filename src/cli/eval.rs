@@ -14,9 +14,9 @@ use posecast::backend::{Backend, BackendKind};
 use posecast::baseline::ZeroVelocity;
 use posecast::data::skeleton::H36M;
 use posecast::data::Protocol;
-use posecast::forecast::Layout;
 use posecast::eval;
 use posecast::eval::compare::{Comparison, TrainingLog};
+use posecast::forecast::Layout;
 
 use super::dataset::DatasetArg;
 use super::model::{load_backend, warn_of_test_leaks};
@@ -137,7 +137,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         return cmu(&args, model.as_ref());
     }
-    let scored: Option<Layout> = args.layout.map(Layout::from).or((skeleton.full_layout == Layout::H36m17.name()).then_some(Layout::H36m17));
+    let scored: Option<Layout> =
+        args.layout.map(Layout::from).or((skeleton.full_layout == Layout::H36m17.name()).then_some(Layout::H36m17));
     let actions = posecast::data::h36m::parse_actions(&args.actions)?;
     if let Some(w) = &args.weights {
         warn_of_test_leaks(w, &args.data)?;
@@ -174,6 +175,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         table.push_report("zero-velocity", &eval::evaluate_on(&zero, &args.data, args.protocol, &actions, scored)?);
     }
     print!("{}", table.render(args.markdown));
+    if report.scored == Layout::H36m17.name() {
+        println!("\nMPJPE over the {} joints of {}.", Layout::H36m17.joints().len(), report.scored);
+    }
     Ok(())
 }
 

@@ -21,8 +21,8 @@ use std::path::Path;
 use serde::Serialize;
 
 use crate::backend::Backend;
-use crate::data::h36m::{DataError, ACTIONS};
 use crate::config::ModelConfig;
+use crate::data::h36m::{DataError, ACTIONS};
 use crate::data::protocol::{test_set, Protocol, TestSet};
 use crate::data::Dataset;
 use crate::pose::layout::Layout;
@@ -110,7 +110,6 @@ pub fn scored_joints(config: &ModelConfig, layout: Option<Layout>) -> Result<(&'
     }
     Ok((joints, layout.name()))
 }
-
 
 /// Future-frame indices scored for a forecast of `output_n` frames at `frame_ms` a frame.
 pub fn eval_frames(output_n: usize, frame_ms: u32) -> Vec<(u32, usize)> {

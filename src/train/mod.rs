@@ -542,8 +542,7 @@ pub fn train(opts: &TrainOptions, stop: Arc<AtomicBool>) -> Result<TrainOutcome>
         tracing::info!("loading training data (S{:?}) from {}", opts.train_subjects, opts.data.display());
         // The recordings' 32 joints, as windows of the run's skeleton (22 or 14 predicted).
         (
-            Dataset::all_windows_except(&opts.data, &opts.train_subjects, &opts.actions, seq_len, &exclude)?
-                .with_skeleton(opts.dataset)?,
+            Dataset::all_windows_except(&opts.data, &opts.train_subjects, &opts.actions, seq_len, &exclude)?.with_skeleton(opts.dataset)?,
             Dataset::all_windows_except(&opts.data, &opts.validation_subjects, &opts.actions, seq_len, &exclude)?
                 .with_skeleton(opts.dataset)?,
         )
