@@ -144,7 +144,7 @@ fn root_frame_51_value_frames_feed_the_14_joints_and_come_back_as_17() {
             assert_eq!(&frame[3 * i..3 * i + 3], &want, "frame {h}, joint {j}");
         }
     }
-    assert_eq!(&got[0][3..6], &[-132.948591f32, 0.0, 0.0]);
+    assert_eq!(&got[0][3..6], &[-132.948591_f64 as f32, 0.0, 0.0]);
     // A joint missing in two frames is filled over time: the same as sending it interpolated.
     let mut with_nulls: Vec<Vec<Value>> = frames.iter().map(|f| f.iter().map(|v| json!(v)).collect()).collect();
     let mut filled = frames.clone();

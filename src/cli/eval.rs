@@ -122,7 +122,12 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         (None, None) => bail!("give --weights FILE or --baseline zero-velocity"),
     };
-    let skeleton = skeleton.unwrap_or(model.config().skeleton);
+    // `--dataset h36m` covers both Human3.6M models (22 and 17 joints).
+    let skeleton = match skeleton {
+        Some(s) if s.dataset == model.config().skeleton.dataset => model.config().skeleton,
+        Some(s) => s,
+        None => model.config().skeleton,
+    };
     if skeleton != model.config().skeleton {
         bail!(
             "{} forecasts the {} skeleton; it cannot be scored on {}",
