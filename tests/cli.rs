@@ -84,8 +84,8 @@ fn eval_reports_json_in_the_documented_shape() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
-    assert_eq!(keys, ["protocol", "input_n", "output_n", "horizons_ms", "actions", "average", "skipped"]);
-    assert_eq!(v["protocol"], "standard");
+    assert_eq!(keys, ["protocol", "input_n", "output_n", "horizons_ms", "actions", "average", "skipped", "scored"]);
+    assert_eq!((&v["protocol"], &v["scored"]), (&serde_json::json!("standard"), &serde_json::json!("h36m-32")));
     assert_eq!(v["skipped"], serde_json::json!(["discussion"]));
     assert_eq!(v["actions"]["walking"], v["average"]);
     assert!((v["average"][0].as_f64().unwrap() - 32.835).abs() < 0.05);
