@@ -297,11 +297,17 @@ fn model_for(skeleton: &Skeleton) -> &'static str {
 
 /// Parse and validate a JSON body.
 pub fn parse_request(body: &[u8], config: &ModelConfig, max_sequences: usize) -> Result<Prepared, RequestError> {
-    let req: ForecastRequest = serde_json::from_slice(body).map_err(|e| match e.classify() {
+    prepare(read_json(body)?, config, max_sequences)
+}
+
+/// A JSON body as `T` (a [`ForecastRequest`], not yet checked against a model, or another
+/// protocol's request): [`RequestError::MalformedJson`] when it is not JSON,
+/// [`RequestError::InvalidRequest`] when it is JSON of another shape.
+pub fn read_json<T: serde::de::DeserializeOwned>(body: &[u8]) -> Result<T, RequestError> {
+    serde_json::from_slice(body).map_err(|e| match e.classify() {
         serde_json::error::Category::Data => RequestError::InvalidRequest(e.to_string()),
         _ => RequestError::MalformedJson(e.to_string()),
-    })?;
-    prepare(req, config, max_sequences)
+    })
 }
 
 /// What a request asks for beyond its frames, checked against the model: the parts of

@@ -11,6 +11,7 @@ use common::TestServer;
 use futures_util::{SinkExt, StreamExt};
 use posecast::backend::{Backend, BackendError, RunningKind};
 use posecast::config::ModelConfig;
+use posecast::server::models::ModelBackend;
 use posecast::server::ServerOptions;
 use posecast::{CpuBackend, ModelWeights};
 use serde_json::{json, Value};
@@ -634,5 +635,57 @@ async fn a_watcher_sees_the_sessions_frames_and_forecasts_and_is_closed_when_it_
     }
     let list: Value = s.conn().await.get("/v1/stream/sessions", &[]).await.unwrap().json().unwrap();
     assert_eq!(list["sessions"], json!([]));
+    s.stop().await;
+}
+
+/// A server of the paper's 10 -> 10 model (random weights, served first) and the 10 -> 25 one.
+async fn two_models() -> TestServer {
+    static SHORT: OnceLock<ModelWeights> = OnceLock::new();
+    let short = SHORT.get_or_init(|| ModelWeights::random(&ModelConfig::paper(10, 10), 7));
+    let backends = [short, weights()]
+        .into_iter()
+        .map(|w| ModelBackend { backend: Box::new(CpuBackend::new(w)) as Box<dyn Backend>, fallback: None })
+        .collect();
+    TestServer::start_models(backends, opts(), true).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_config_picks_the_sessions_model_as_post_predict_would() {
+    let s = two_models().await;
+    let frames = walk(9, 10);
+    // (config, the model that must answer, its forecast frames)
+    let cases = [
+        (json!({}), "tim-h36m-10-10", 10),
+        (json!({ "horizon_ms": 1000 }), "tim-h36m-10-25", 25),
+        (json!({ "horizon_ms": 400 }), "tim-h36m-10-10", 10),
+        (json!({ "model": "tim-h36m-10-25", "horizon_ms": 400 }), "tim-h36m-10-25", 10),
+    ];
+    for (config, name, horizon) in cases {
+        let mut ws = s.connect().await;
+        send(&mut ws, &config).await;
+        let ready = next_json(&mut ws).await;
+        assert_eq!(ready["ready"]["model"], name, "{config}: {ready}");
+        for (k, f) in frames.iter().enumerate() {
+            send(&mut ws, &frame_msg(k as f64 * 40.0, f)).await;
+        }
+        let got = next_json(&mut ws).await;
+        assert_eq!(got["forecast"]["model"], name, "{config}");
+        assert_eq!(got["forecast"]["frames"].as_array().map(Vec::len), Some(horizon), "{config}");
+        let mut body = config.clone();
+        body["frames"] = json!(frames);
+        body["timestamps_ms"] = json!((0..frames.len()).map(|k| k as f64 * 40.0).collect::<Vec<_>>());
+        body["model"] = json!(name);
+        assert_close(&got["forecast"], &s.post(&body).await, 1e-5, name);
+        ws.close(None).await.unwrap();
+    }
+    // An unknown name is the config's error, listing the served ones; the session goes on.
+    let mut ws = s.connect().await;
+    send(&mut ws, &json!({ "model": "tim-h36m-10-50" })).await;
+    let e = next_json(&mut ws).await;
+    assert_eq!(error_code(&e), "unknown_model");
+    assert!(e["error"]["message"].as_str().unwrap().contains("`tim-h36m-10-10`, `tim-h36m-10-25`"), "{e}");
+    send(&mut ws, &json!({ "model": "tim-h36m-10-25" })).await;
+    assert_eq!(next_json(&mut ws).await["ready"]["model"], "tim-h36m-10-25");
+    ws.close(None).await.unwrap();
     s.stop().await;
 }

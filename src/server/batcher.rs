@@ -34,7 +34,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
 use crate::backend::{Backend, BackendError};
-use crate::server::metrics::Metrics;
+use crate::server::metrics::ModelMetrics;
 
 /// Builds the backend to switch to after a device failure.
 pub type Fallback = Box<dyn FnOnce() -> Result<Box<dyn Backend>, String> + Send>;
@@ -88,7 +88,7 @@ struct Shared {
     ready: AtomicBool,
     /// (backend kind, adapter/device name) in use.
     backend: RwLock<(String, String)>,
-    metrics: Arc<Metrics>,
+    metrics: Arc<ModelMetrics>,
 }
 
 impl Shared {
@@ -130,7 +130,7 @@ impl Batcher {
         backend: Box<dyn Backend>,
         fallback: Option<Fallback>,
         opts: BatcherOptions,
-        metrics: Arc<Metrics>,
+        metrics: Arc<ModelMetrics>,
     ) -> std::io::Result<Self> {
         let config = backend.config().clone();
         let (kind, device) = (backend.kind().to_string(), backend.device_name());
@@ -512,7 +512,7 @@ mod tests {
     fn batcher(max_batch: usize, queue: usize) -> (Batcher, ModelConfig) {
         let c = ModelConfig::paper(10, 25);
         let w = ModelWeights::random(&c, 3);
-        let metrics = Arc::new(Metrics::new(&c, queue));
+        let metrics = Arc::new(ModelMetrics::new(&Arc::new(crate::server::metrics::Metrics::new()), &c, queue));
         let opts = BatcherOptions { max_batch, max_delay: Duration::from_millis(1), queue_capacity: queue };
         let b = Batcher::start(Box::new(crate::cpu::CpuBackend::new(&w)), None, opts, metrics).expect("thread");
         (b, c)

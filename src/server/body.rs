@@ -1,11 +1,14 @@
 //! Bodies in and out of the JSON routes.
 //!
 //! - [`ForecastBody`]: the typed extractor of `POST /predict`. In this order, each failure
-//!   as its [`ApiError`]: the content type is JSON (415), the model is ready (503), the whole
-//!   body arrives within `--max-body-bytes` (413) and `--body-read-timeout-s` (408), and
-//!   [`forecast::parse_request`] (the code of `posecast predict`) accepts it (400, 422).
+//!   as its [`ApiError`]: the content type is JSON (415), a model is ready (503), the whole
+//!   body arrives within `--max-body-bytes` (413) and `--body-read-timeout-s` (408), it is a
+//!   request (400, 422), its model is picked ([`super::models`]; 422 for an unknown name)
+//!   and [`forecast::prepare`] (the code of `posecast predict`) accepts it for that model
+//!   (422), which is ready (503).
 //! - [`require_json`], [`json_content_type`], [`read_body`]: those checks one by one, for
-//!   the v2 `infer` body ([`super::v2`]), whose protocol leaves the content type optional.
+//!   the v2 `infer` body ([`super::v2`]), whose protocol leaves the content type optional;
+//!   [`read_body`] is the one body read, with its limit and deadline, of both.
 //! - [`JsonBytes`]: a response serialised ahead (off the runtime when large), [`to_json`].
 //! - [`offload`]: parsing and serialising above [`OFFLOAD_BODY_BYTES`] or
 //!   [`OFFLOAD_SEQUENCES`] run on the blocking pool, so a large request never stalls the
@@ -22,23 +25,26 @@ use axum::http::{header, HeaderMap, HeaderValue};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
-use super::batcher::IncomingGuard;
 use super::error::ApiError;
+use super::models::{Incoming, Model};
+use super::options::ServerOptions;
 use super::state::AppState;
-use crate::forecast::{self, Prepared};
+use crate::forecast::{self, ForecastRequest, Prepared};
 
 /// Bodies above this size are parsed on the blocking pool.
 pub(super) const OFFLOAD_BODY_BYTES: usize = 64 << 10;
 /// Responses of more sequences than this are built on the blocking pool.
 pub(super) const OFFLOAD_SEQUENCES: usize = 16;
 
-/// A `POST /predict` body, checked and parsed.
+/// A `POST /predict` body, checked and parsed, and the model it goes to.
 pub(super) struct ForecastBody {
+    /// The model that answers it ([`super::models`] says which).
+    pub(super) model: Arc<Model>,
     pub(super) prepared: Prepared,
     /// Counts the request as on its way to the batcher from the moment its body is in; drop
     /// it once submitted. The batcher waits for a request being parsed, never for an upload
     /// that may stall for as long as the body deadline.
-    pub(super) incoming: IncomingGuard,
+    pub(super) incoming: Incoming,
 }
 
 impl FromRequest<Arc<AppState>> for ForecastBody {
@@ -46,18 +52,25 @@ impl FromRequest<Arc<AppState>> for ForecastBody {
 
     async fn from_request(req: Request, st: &Arc<AppState>) -> Result<Self, ApiError> {
         require_json(req.headers())?;
-        if !st.batcher.is_ready() {
+        if !st.models.any_ready() {
             return Err(ApiError::NotReady);
         }
-        let deadline = st.opts.body_read_timeout;
-        let body = tokio::time::timeout(deadline, read_body(req, st.opts.max_body_bytes))
-            .await
-            .map_err(|_| ApiError::BodyTimeout { limit_s: deadline.as_secs_f64() })??;
-        let incoming = st.batcher.incoming();
+        let body = read_body(req, &st.opts).await?;
+        // On its way to every model's batcher until its model is known.
+        let incoming = st.models.incoming();
         let s = st.clone();
-        let prepared =
-            offload(body.len() > OFFLOAD_BODY_BYTES, move || forecast::parse_request(&body, &s.model, s.opts.max_sequences)).await??;
-        Ok(ForecastBody { prepared, incoming })
+        let (model, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
+            let request: ForecastRequest = forecast::read_json(&body)?;
+            let model = s.models.pick(&request)?.clone();
+            let prepared = forecast::prepare(request, &model.config, s.opts.max_sequences)?;
+            Ok((model, prepared))
+        })
+        .await??;
+        if !model.batcher.is_ready() {
+            return Err(ApiError::NotReady);
+        }
+        let incoming = incoming.keep(&model);
+        Ok(ForecastBody { model, prepared, incoming })
     }
 }
 
@@ -80,10 +93,14 @@ pub(super) fn json_content_type(value: &HeaderValue) -> Result<(), ApiError> {
     }
 }
 
-/// The whole body, within the router's `DefaultBodyLimit` (`limit`, the same number, names
-/// it in the 413).
-pub(super) async fn read_body(req: Request, limit: usize) -> Result<Bytes, ApiError> {
-    Bytes::from_request(req, &()).await.map_err(|r| ApiError::from_body_rejection(r, limit))
+/// The whole body, within the router's `DefaultBodyLimit` (`--max-body-bytes`, named in the
+/// 413) and `--body-read-timeout-s` (408): the one body read of every route that takes a body.
+pub(super) async fn read_body(req: Request, opts: &ServerOptions) -> Result<Bytes, ApiError> {
+    let (limit, deadline) = (opts.max_body_bytes, opts.body_read_timeout);
+    match tokio::time::timeout(deadline, Bytes::from_request(req, &())).await {
+        Ok(body) => body.map_err(|r| ApiError::from_body_rejection(r, limit)),
+        Err(_) => Err(ApiError::BodyTimeout { limit_s: deadline.as_secs_f64() }),
+    }
 }
 
 /// Run `f` here when it is small work, on the blocking pool when it is not.

@@ -73,7 +73,7 @@ impl DemoSet {
 
 /// `GET /v1/demo/windows`.
 pub(super) async fn list(State(st): State<Arc<AppState>>) -> Json<Value> {
-    let m = &st.model;
+    let m = &st.models.default_model().config;
     let actions: Vec<Value> = st
         .opts
         .demo
@@ -109,7 +109,7 @@ pub(super) async fn window(
         "index": w.index,
         "subaction": w.subaction,
         "start_frame": w.start_frame,
-        "fps": st.model.fps,
+        "fps": st.models.default_model().config.fps,
         "layout": "h36m-32",
         "observed": observed.iter().map(|p| p.to_vec()).collect::<Vec<_>>(),
         "truth": truth.iter().map(|p| p.to_vec()).collect::<Vec<_>>()

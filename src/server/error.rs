@@ -34,7 +34,8 @@ pub enum ApiError {
     Unauthorized,
     #[error("no route for {0}")]
     NotFound(String),
-    #[error("no model named `{found}`; this server serves `{served}`")]
+    /// `served`: every served name, each in backticks.
+    #[error("no model named `{found}`; this server serves {served}")]
     ModelNotFound { found: String, served: String },
     /// An Open Inference Protocol request whose tensors do not fit the model's input.
     #[error("invalid inference request: {0}")]

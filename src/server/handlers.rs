@@ -1,7 +1,8 @@
 //! The handlers of the posecast API's own routes (the router in [`super::router`] names
 //! them): thin, each a few lines over [`AppState`], with its failures as [`ApiError`]s.
-//! `POST /predict` takes its body already checked and parsed ([`ForecastBody`]) and runs it
-//! through the batcher ([`run_batch`]), answering [`crate::forecast::Prepared::response`].
+//! `POST /predict` takes its body already checked and parsed, with its model picked
+//! ([`ForecastBody`]), and runs it through that model's batcher ([`run_batch`]), answering
+//! [`crate::forecast::Prepared::response`].
 
 use std::sync::Arc;
 
@@ -13,22 +14,24 @@ use serde_json::{json, Value};
 
 use super::body::{offload, to_json, ForecastBody, JsonBytes, OFFLOAD_SEQUENCES};
 use super::error::ApiError;
+use super::models::Model;
 use super::openapi;
 use super::state::{run_batch, AppState};
+use crate::config::ModelConfig;
 use crate::data::skeleton::Skeleton;
 
-/// `POST /predict`: a forecast for every sequence of the body.
+/// `POST /predict`: a forecast for every sequence of the body, by the model it picked.
 pub(super) async fn predict(State(st): State<Arc<AppState>>, body: ForecastBody) -> Result<JsonBytes, ApiError> {
-    let ForecastBody { prepared, incoming } = body;
+    let ForecastBody { model, prepared, incoming } = body;
     let sequences = prepared.sequences.len();
-    tracing::debug!(sequences, queued = st.batcher.queue_depth(), "submitting");
+    tracing::debug!(sequences, model = %model.config.name, queued = model.batcher.queue_depth(), "submitting");
     let input = prepared.batch_input();
     // No longer "on its way" once submitted: released first, so the batcher never waits for
     // the very job it has just received.
     drop(incoming);
-    let out = run_batch(&st, input, sequences).await?;
+    let out = run_batch(&st, &model, input, sequences).await?;
     offload(sequences > OFFLOAD_SEQUENCES, move || {
-        let m = &st.model;
+        let m = &model.config;
         let outputs: Vec<&[f32]> = out.chunks(m.nodes * m.seq_len()).collect();
         to_json(&prepared.response(m, &outputs)?)
     })
@@ -40,9 +43,10 @@ pub(super) async fn healthz() -> Json<Value> {
     Json(json!({ "status": "ok" }))
 }
 
-/// `GET /readyz`: 200 once the warm-up forecast succeeded, 503 before and after a device failure.
+/// `GET /readyz`: 200 once every model's warm-up forecast succeeded, 503 before and after a
+/// device failure.
 pub(super) async fn readyz(State(st): State<Arc<AppState>>) -> Result<Json<Value>, ApiError> {
-    if st.batcher.is_ready() {
+    if st.models.all_ready() {
         Ok(Json(json!({ "status": "ready" })))
     } else {
         Err(ApiError::NotReady)
@@ -55,32 +59,36 @@ pub(super) async fn metrics(State(st): State<Arc<AppState>>) -> Response {
     ([(header::CONTENT_TYPE, content_type)], st.metrics.render()).into_response()
 }
 
-/// `GET /v1/models`: the one model served, what it takes and where it runs.
+/// `GET /v1/models`: every served model, the default first: what it takes and where it runs.
 pub(super) async fn models(State(st): State<Arc<AppState>>) -> Json<Value> {
-    let m = &st.model;
-    let (backend, adapter) = st.batcher.backend();
-    Json(json!({
-        "models": [{
-            "name": m.name,
-            "input_n": m.input_n,
-            "output_n": m.output_n,
-            "fps": m.fps,
-            "horizon_ms": m.horizon_ms(),
-            "frame_layouts": frame_layouts(m.skeleton),
-            "skeleton": m.skeleton.name,
-            "dataset": m.skeleton.dataset,
-            "tim": {
-                "layout": m.tim_layout().map(|l| l.name()),
-                "raw_frames": m.raw_frames,
-                "banks": m.banks
-            },
-            "backend": backend,
-            "adapter": adapter,
-            "requested_adapter": st.opts.requested_adapter,
-            "max_sequences": st.opts.max_sequences,
-            "max_batch": st.opts.max_batch
-        }]
-    }))
+    let models: Vec<Value> = st.models.iter().map(|model| describe(&st, model)).collect();
+    Json(json!({ "models": models }))
+}
+
+/// One model's entry in `/v1/models`.
+fn describe(st: &AppState, model: &Model) -> Value {
+    let m = &model.config;
+    let (backend, adapter) = model.batcher.backend();
+    json!({
+        "name": m.name,
+        "input_n": m.input_n,
+        "output_n": m.output_n,
+        "fps": m.fps,
+        "horizon_ms": m.horizon_ms(),
+        "frame_layouts": frame_layouts(m.skeleton),
+        "skeleton": m.skeleton.name,
+        "dataset": m.skeleton.dataset,
+        "tim": {
+            "layout": m.tim_layout().map(|l| l.name()),
+            "raw_frames": m.raw_frames,
+            "banks": m.banks
+        },
+        "backend": backend,
+        "adapter": adapter,
+        "requested_adapter": st.opts.requested_adapter,
+        "max_sequences": st.opts.max_sequences,
+        "max_batch": st.opts.max_batch
+    })
 }
 
 /// The frame layouts a model takes: its predicted joints and the full skeleton. Human3.6M's
@@ -95,5 +103,6 @@ fn frame_layouts(s: &Skeleton) -> Value {
 
 /// `GET /openapi.json`: this server's OpenAPI document.
 pub(super) async fn openapi(State(st): State<Arc<AppState>>) -> Json<Value> {
-    Json(openapi::document(&st.model, &st.opts))
+    let models: Vec<&ModelConfig> = st.models.iter().map(|m| &m.config).collect();
+    Json(openapi::document(&models, &st.opts))
 }

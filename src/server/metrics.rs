@@ -4,6 +4,14 @@
 //! rather than installing a process-wide recorder: several servers can live in one process
 //! (the tests start many) and each one's `/metrics` shows only its own traffic. Nothing here
 //! touches the global `metrics` recorder, so an embedding program may install its own.
+//!
+//! A server serves several models, each with its own batcher: the series of a model's
+//! batcher (forward, batch, queue, backend) are its [`ModelMetrics`], labelled
+//! `model="<name>"`; the rest (HTTP, connections, streaming, `posecast_ready`) are the
+//! server's. `posecast_ready` is 1 when every model is ready, as `/readyz` answers.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
 
 use metrics::{Counter, Gauge, Histogram, Key, KeyName, Label, Level, Metadata, Recorder, SharedString, Unit};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder};
@@ -39,17 +47,14 @@ const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256
 
 static METADATA: Metadata<'static> = Metadata::new(module_path!(), Level::INFO, Some(module_path!()));
 
+/// The server's series, and the recorder every [`ModelMetrics`] registers on.
 pub struct Metrics {
     recorder: PrometheusRecorder,
     handle: PrometheusHandle,
-    pub forward_seconds: Histogram,
-    pub batch_size: Histogram,
-    pub queue_wait: Histogram,
-    pub queue_depth: Gauge,
-    pub queue_rejections: Counter,
-    pub forecasts: Counter,
-    pub fallbacks: Counter,
     ready: Gauge,
+    /// Models registered ([`ModelMetrics::new`]) and, of those, ready now.
+    models: AtomicUsize,
+    models_ready: AtomicUsize,
     connections_open: Gauge,
     pub stream_sessions_open: Gauge,
     pub stream_watchers_open: Gauge,
@@ -60,7 +65,7 @@ pub struct Metrics {
 }
 
 impl Metrics {
-    pub fn new(model: &ModelConfig, queue_capacity: usize) -> Self {
+    pub fn new() -> Self {
         let builder = PrometheusBuilder::new()
             .set_buckets_for_metric(Matcher::Full(HTTP_DURATION.into()), SECONDS_BUCKETS)
             .and_then(|b| b.set_buckets_for_metric(Matcher::Full(FORWARD_DURATION.into()), SECONDS_BUCKETS))
@@ -125,14 +130,9 @@ impl Metrics {
 
         let key = |name: &'static str| Key::from_name(name);
         let m = Metrics {
-            forward_seconds: recorder.register_histogram(&key(FORWARD_DURATION), &METADATA),
-            batch_size: recorder.register_histogram(&key(BATCH_SIZE), &METADATA),
-            queue_wait: recorder.register_histogram(&key(QUEUE_WAIT), &METADATA),
-            queue_depth: recorder.register_gauge(&key(QUEUE_DEPTH), &METADATA),
-            queue_rejections: recorder.register_counter(&key(QUEUE_REJECTIONS), &METADATA),
-            forecasts: recorder.register_counter(&key(FORECASTS), &METADATA),
-            fallbacks: recorder.register_counter(&key(BACKEND_FALLBACKS), &METADATA),
             ready: recorder.register_gauge(&key(READY), &METADATA),
+            models: AtomicUsize::new(0),
+            models_ready: AtomicUsize::new(0),
             connections_open: recorder.register_gauge(&key(CONNECTIONS_OPEN), &METADATA),
             stream_sessions_open: recorder.register_gauge(&key(STREAM_SESSIONS_OPEN), &METADATA),
             stream_watchers_open: recorder.register_gauge(&key(STREAM_WATCHERS_OPEN), &METADATA),
@@ -141,7 +141,6 @@ impl Metrics {
             handle: recorder.handle(),
             recorder,
         };
-        m.queue_depth.set(0.0);
         m.ready.set(0.0);
         m.connections_open.set(0.0);
         m.stream_sessions_open.set(0.0);
@@ -151,36 +150,13 @@ impl Metrics {
         for reason in ["superseded", "in_flight", "watch_lagged"] {
             m.stream_dropped(reason, 0);
         }
-        m.recorder.register_gauge(&key(QUEUE_CAPACITY), &METADATA).set(queue_capacity as f64);
-        let labels = vec![
-            Label::new("name", model.name.clone()),
-            Label::new("input_n", model.input_n.to_string()),
-            Label::new("output_n", model.output_n.to_string()),
-            Label::new("fps", model.fps.to_string()),
-        ];
-        m.recorder.register_gauge(&Key::from_parts(MODEL_INFO, labels), &METADATA).set(1.0);
         m
     }
 
-    /// Mark `backend` on `adapter` as the one in use (1); a previous one drops to 0.
-    pub fn set_backend(&self, backend: &str, adapter: &str, previous: Option<(&str, &str)>) {
-        let gauge = |b: &str, a: &str| {
-            let labels = vec![Label::new("backend", b.to_string()), Label::new("adapter", a.to_string())];
-            self.recorder.register_gauge(&Key::from_parts(BACKEND_INFO, labels), &METADATA)
-        };
-        if let Some((b, a)) = previous {
-            gauge(b, a).set(0.0);
-        }
-        gauge(backend, adapter).set(1.0);
-    }
-
-    pub fn set_ready(&self, ready: bool) {
-        self.ready.set(if ready { 1.0 } else { 0.0 });
-    }
-
-    pub fn forward_error(&self, reason: &'static str) {
-        let key = Key::from_parts(FORWARD_ERRORS, vec![Label::new("reason", reason)]);
-        self.recorder.register_counter(&key, &METADATA).increment(1);
+    /// `posecast_ready`: 1 when every registered model is ready.
+    fn update_ready(&self) {
+        let (ready, all) = (self.models_ready.load(Ordering::SeqCst), self.models.load(Ordering::SeqCst));
+        self.ready.set(if all > 0 && ready == all { 1.0 } else { 0.0 });
     }
 
     /// Count one answered HTTP request. `route` is the matched route pattern (never the raw
@@ -234,5 +210,95 @@ impl Metrics {
     /// Fold recent histogram samples into their buckets, so memory stays flat between scrapes.
     pub fn upkeep(&self) {
         self.handle.run_upkeep();
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Metrics::new()
+    }
+}
+
+/// One served model's series: those of its batcher, each labelled `model="<name>"`, on the
+/// server's recorder.
+pub struct ModelMetrics {
+    server: Arc<Metrics>,
+    /// The `model` label.
+    name: String,
+    ready: AtomicBool,
+    pub forward_seconds: Histogram,
+    pub batch_size: Histogram,
+    pub queue_wait: Histogram,
+    pub queue_depth: Gauge,
+    pub queue_rejections: Counter,
+    pub forecasts: Counter,
+    pub fallbacks: Counter,
+}
+
+impl ModelMetrics {
+    /// Register `model`'s series (its queue holds `queue_capacity` sequences) on `server`.
+    pub fn new(server: &Arc<Metrics>, model: &ModelConfig, queue_capacity: usize) -> Self {
+        let name = model.name.clone();
+        let key = |metric: &'static str| Key::from_parts(metric, vec![Label::new("model", name.clone())]);
+        let r = &server.recorder;
+        let m = ModelMetrics {
+            forward_seconds: r.register_histogram(&key(FORWARD_DURATION), &METADATA),
+            batch_size: r.register_histogram(&key(BATCH_SIZE), &METADATA),
+            queue_wait: r.register_histogram(&key(QUEUE_WAIT), &METADATA),
+            queue_depth: r.register_gauge(&key(QUEUE_DEPTH), &METADATA),
+            queue_rejections: r.register_counter(&key(QUEUE_REJECTIONS), &METADATA),
+            forecasts: r.register_counter(&key(FORECASTS), &METADATA),
+            fallbacks: r.register_counter(&key(BACKEND_FALLBACKS), &METADATA),
+            ready: AtomicBool::new(false),
+            server: server.clone(),
+            name: name.clone(),
+        };
+        m.queue_depth.set(0.0);
+        r.register_gauge(&key(QUEUE_CAPACITY), &METADATA).set(queue_capacity as f64);
+        let labels = vec![
+            Label::new("name", model.name.clone()),
+            Label::new("input_n", model.input_n.to_string()),
+            Label::new("output_n", model.output_n.to_string()),
+            Label::new("fps", model.fps.to_string()),
+        ];
+        r.register_gauge(&Key::from_parts(MODEL_INFO, labels), &METADATA).set(1.0);
+        server.models.fetch_add(1, Ordering::SeqCst);
+        server.update_ready();
+        m
+    }
+
+    fn labels(&self, more: Vec<Label>) -> Vec<Label> {
+        let mut labels = vec![Label::new("model", self.name.clone())];
+        labels.extend(more);
+        labels
+    }
+
+    /// Mark `backend` on `adapter` as the one in use (1); a previous one drops to 0.
+    pub fn set_backend(&self, backend: &str, adapter: &str, previous: Option<(&str, &str)>) {
+        let gauge = |b: &str, a: &str| {
+            let labels = self.labels(vec![Label::new("backend", b.to_string()), Label::new("adapter", a.to_string())]);
+            self.server.recorder.register_gauge(&Key::from_parts(BACKEND_INFO, labels), &METADATA)
+        };
+        if let Some((b, a)) = previous {
+            gauge(b, a).set(0.0);
+        }
+        gauge(backend, adapter).set(1.0);
+    }
+
+    /// This model's readiness; the server's `posecast_ready` follows all of them.
+    pub fn set_ready(&self, ready: bool) {
+        if self.ready.swap(ready, Ordering::SeqCst) != ready {
+            if ready {
+                self.server.models_ready.fetch_add(1, Ordering::SeqCst);
+            } else {
+                self.server.models_ready.fetch_sub(1, Ordering::SeqCst);
+            }
+        }
+        self.server.update_ready();
+    }
+
+    pub fn forward_error(&self, reason: &'static str) {
+        let key = Key::from_parts(FORWARD_ERRORS, self.labels(vec![Label::new("reason", reason)]));
+        self.server.recorder.register_counter(&key, &METADATA).increment(1);
     }
 }

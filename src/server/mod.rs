@@ -5,7 +5,9 @@
 //!
 //! - [`options`]: [`ServerOptions`], their defaults and validation, [`ServerError`].
 //! - `state`: the `AppState` every handler shares, and the one path from a parsed
-//!   request to the model through the [`batcher`] (`run_batch`).
+//!   request to its model through the [`batcher`] (`run_batch`).
+//! - [`models`]: the served models (one or several weight files), each with its own batcher
+//!   and metrics, and the rule that picks the model of a request.
 //! - `router`: the route table (method, path, handler, open or behind the key), the
 //!   [`Router`] built from it with its layers and fallbacks, [`routes`].
 //! - `handlers`: `POST /predict`, `/healthz`, `/readyz`, `/metrics`, `/v1/models`,
@@ -23,7 +25,7 @@
 //!   validation and the same batcher.
 //! - [`page`]: the live page at `GET /`; [`demo`]: the S5 windows it replays (`--demo-data`).
 //! - [`conn`] accepts connections and holds each to its header-read and idle deadlines and
-//!   the cap on open connections; the body deadline is the body extractor's.
+//!   the cap on open connections; the body deadline is the body extractors' (`body`).
 //! - [`metrics`]: the Prometheus metrics; [`openapi`]: the served document.
 //!
 //! Policy: handlers are thin (check, parse, submit, answer); every check a body gets is in
@@ -40,6 +42,7 @@ pub mod demo;
 pub mod error;
 mod handlers;
 pub mod metrics;
+pub mod models;
 mod observe;
 pub mod openapi;
 pub mod options;
@@ -59,8 +62,9 @@ use tokio::net::TcpListener;
 
 use crate::backend::Backend;
 use crate::config::ModelConfig;
-use batcher::{Batcher, BatcherOptions, Fallback, ForwardError};
+use batcher::{Fallback, ForwardError};
 use metrics::Metrics;
+use models::{ModelBackend, Models};
 use state::AppState;
 
 pub use error::ERROR_CODES;
@@ -78,39 +82,57 @@ impl Server {
     /// A server on `backend`, not yet ready (see [`Server::warm_up`]). `fallback` builds the
     /// backend to switch to after a device failure.
     pub fn new(backend: Box<dyn Backend>, fallback: Option<Fallback>, opts: ServerOptions) -> Result<Self, ServerError> {
-        opts.validate()?;
-        let model = backend.config().clone();
-        let metrics = Arc::new(Metrics::new(&model, opts.queue));
-        let batcher_opts = BatcherOptions { max_batch: opts.max_batch, max_delay: opts.max_delay, queue_capacity: opts.queue };
-        let batcher = Batcher::start(backend, fallback, batcher_opts, metrics.clone())?;
-        let sessions = stream::Sessions::new(opts.max_sessions);
-        Ok(Server { state: Arc::new(AppState { opts, model, batcher, metrics, sessions }) })
+        Self::with_models(vec![ModelBackend { backend, fallback }], opts)
     }
 
+    /// A server of several models, the first the default (see [`models`] for which one
+    /// answers a request); their names must differ.
+    pub fn with_models(backends: Vec<ModelBackend>, opts: ServerOptions) -> Result<Self, ServerError> {
+        opts.validate()?;
+        let metrics = Arc::new(Metrics::new());
+        let models = Models::start(backends, &opts, &metrics)?;
+        let sessions = stream::Sessions::new(opts.max_sessions);
+        Ok(Server { state: Arc::new(AppState { opts, models, metrics, sessions }) })
+    }
+
+    /// The default model (the first served).
     pub fn model(&self) -> &ModelConfig {
-        &self.state.model
+        &self.state.models.default_model().config
+    }
+
+    /// Every served model, the default first.
+    pub fn models(&self) -> Vec<&ModelConfig> {
+        self.state.models.iter().map(|m| &m.config).collect()
     }
 
     pub fn options(&self) -> &ServerOptions {
         &self.state.opts
     }
 
-    /// Run one forecast through the batcher; `/readyz` answers 200 once it succeeded.
+    /// Run one forecast through each model's batcher, one model after the other; `/readyz`
+    /// answers 200 once every one succeeded.
     pub async fn warm_up(&self) -> Result<(), ForwardError> {
-        let started = Instant::now();
-        self.state.batcher.warm_up().await?;
-        let (backend, adapter) = self.state.batcher.backend();
-        tracing::info!(%backend, %adapter, ms = started.elapsed().as_secs_f64() * 1e3, "warm-up done: ready");
+        for m in self.state.models.iter() {
+            let started = Instant::now();
+            if let Err(e) = m.batcher.warm_up().await {
+                tracing::error!(model = %m.config.name, error = %e, "warm-up failed");
+                return Err(e);
+            }
+            let (backend, adapter) = m.batcher.backend();
+            let ms = started.elapsed().as_secs_f64() * 1e3;
+            tracing::info!(model = %m.config.name, %backend, %adapter, ms, "warm-up done: model ready");
+        }
         Ok(())
     }
 
+    /// Whether every model is ready.
     pub fn is_ready(&self) -> bool {
-        self.state.batcher.is_ready()
+        self.state.models.all_ready()
     }
 
-    /// Sequences waiting for a forward.
+    /// Sequences waiting for a forward, all models together.
     pub fn queue_depth(&self) -> usize {
-        self.state.batcher.queue_depth()
+        self.state.models.iter().map(|m| m.batcher.queue_depth()).sum()
     }
 
     /// The Prometheus text of this server's metrics.
@@ -120,7 +142,7 @@ impl Server {
 
     /// The OpenAPI document of this server.
     pub fn openapi(&self) -> serde_json::Value {
-        openapi::document(&self.state.model, &self.state.opts)
+        openapi::document(&self.models(), &self.state.opts)
     }
 
     /// The router: every route of [`routes`], with the fallbacks, body limit, request ids,
@@ -160,8 +182,8 @@ impl Server {
         self.state.sessions.drained().await;
         upkeep.abort();
         let state = self.state.clone();
-        // Joining the batcher thread blocks; it returns once every queued job is answered.
-        if tokio::task::spawn_blocking(move || state.batcher.close()).await.is_err() {
+        // Joining the batcher threads blocks; each returns once every queued job is answered.
+        if tokio::task::spawn_blocking(move || state.models.iter().for_each(|m| m.batcher.close())).await.is_err() {
             tracing::error!("closing the batcher failed");
         }
         tracing::info!("server stopped");

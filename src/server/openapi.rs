@@ -1,5 +1,6 @@
 //! The OpenAPI 3 document served at `/openapi.json`, built for the running server: its
-//! limits, its model's shapes, and whether an API key is required. A test checks that its
+//! limits, its models' shapes (the shortest input and the longest horizon among them, the
+//! served names), and whether an API key is required. A test checks that its
 //! paths and methods are exactly the router's.
 
 use serde_json::{json, Map, Value};
@@ -30,10 +31,15 @@ fn ok_json(description: &str, schema: &str) -> Value {
     })
 }
 
-/// The document for a server with these options and model.
-pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
+/// The document for a server with these options and models (the default first; at least one).
+pub fn document(models: &[&ModelConfig], opts: &ServerOptions) -> Value {
     let keyed = opts.api_key.is_some();
+    let Some(model) = models.first() else { return json!({}) };
     let frame_ms = model.frame_ms();
+    let input_n = models.iter().map(|m| m.input_n).min().unwrap_or(model.input_n);
+    let horizon_ms = models.iter().map(|m| m.horizon_ms()).max().unwrap_or(model.horizon_ms());
+    let names: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
+    let listed = names.iter().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ");
     // The 32-bit range, so that a schema-driven client knows 1e39 is refused (`non_finite_value`).
     let number = json!({
         "type": ["number", "null"], "minimum": -(f32::MAX as f64), "maximum": f32::MAX as f64,
@@ -48,8 +54,8 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
     });
     let sequence = json!({
         "type": "array",
-        "description": format!("Frames oldest first, one layout throughout; the last {} are observed.", model.input_n),
-        "minItems": model.input_n, "items": frame
+        "description": format!("Frames oldest first, one layout throughout; the last input_n (the model's: {input_n} or more) are observed."),
+        "minItems": input_n, "items": frame
     });
     let out_frame = json!({ "type": "array", "description": "One forecast frame, in the layout of the request's sequence.", "items": { "type": "number" } });
     let out_sequence = json!({ "type": "array", "items": out_frame });
@@ -131,8 +137,8 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
     let models = with_common(
         json!({
             "operationId": "listModels",
-            "summary": "The served model: shapes, frame layouts, backend and adapter.",
-            "responses": { "200": ok_json("The model.", "ModelList") }
+            "summary": "The served models, the default first: shapes, frame layouts, backend and adapter.",
+            "responses": { "200": ok_json("The models.", "ModelList") }
         }),
         false,
     );
@@ -150,7 +156,7 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
             "operationId": "stream",
             "summary": "A streaming session over WebSocket: a config, then one message per observed frame; forecasts come back as the history allows.",
             "description": format!(
-                "Upgrade with the WebSocket handshake (`Connection: Upgrade`, `Upgrade: websocket`, `Sec-WebSocket-Version: 13`, `Sec-WebSocket-Key`). The first message is the config, `{{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"every\": N | \"on_request\": true, \"name\"}}` (all optional, checked as on POST /predict), answered `{{\"ready\": {{\"session\", ...}}}}` (the id to watch the session by, GET /v1/stream/watch/{{session}}); then `{{\"t_ms\": 1234.5, \"frame\": [...]}}` per frame, and `{{\"type\": \"forecast_now\"}}` to ask for one. Once the history covers the model's last {} ms, due frames are answered `{{\"t_ms\": ..., \"forecast\": <ForecastResponse>}}`; a bad message gets `{{\"error\": {{\"code\", \"message\"}}}}` and the session goes on. A slow reader gets only the newest forecast. At most {} sessions; messages up to {} bytes (larger closes with 1009); at most {} messages a second; idle sessions close after {} s. See the README's Streaming section.",
+                "Upgrade with the WebSocket handshake (`Connection: Upgrade`, `Upgrade: websocket`, `Sec-WebSocket-Version: 13`, `Sec-WebSocket-Key`). The first message is the config, `{{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"every\": N | \"on_request\": true, \"name\"}}` (all optional, checked as on POST /predict, which also picks the session's model), answered `{{\"ready\": {{\"session\", ...}}}}` (the id to watch the session by, GET /v1/stream/watch/{{session}}); then `{{\"t_ms\": 1234.5, \"frame\": [...]}}` per frame, and `{{\"type\": \"forecast_now\"}}` to ask for one. Once the history covers the model's last {} ms, due frames are answered `{{\"t_ms\": ..., \"forecast\": <ForecastResponse>}}`; a bad message gets `{{\"error\": {{\"code\", \"message\"}}}}` and the session goes on. A slow reader gets only the newest forecast. At most {} sessions; messages up to {} bytes (larger closes with 1009); at most {} messages a second; idle sessions close after {} s. See the README's Streaming section.",
                 (model.input_n - 1) as u32 * frame_ms,
                 opts.max_sessions,
                 opts.max_body_bytes,
@@ -205,8 +211,8 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
     );
     let model_name = json!([{
         "name": "model_name", "in": "path", "required": true,
-        "description": format!("The served model's name, `{}`.", model.name),
-        "schema": { "type": "string", "enum": [model.name] }
+        "description": format!("A served model's name: {listed}."),
+        "schema": { "type": "string", "enum": names }
     }]);
     let with_model_name = |mut op: Value| {
         if let Some(params) = op["parameters"].as_array_mut() {
@@ -280,8 +286,8 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
                         "type": "array", "minItems": 1, "maxItems": opts.max_sequences, "items": sequence
                     },
                     "horizon_ms": {
-                        "type": "integer", "minimum": frame_ms, "maximum": model.horizon_ms(), "multipleOf": frame_ms,
-                        "description": format!("Forecast length; default {} ms ({} frames).", model.horizon_ms(), model.output_n)
+                        "type": "integer", "minimum": frame_ms, "maximum": horizon_ms, "multipleOf": frame_ms,
+                        "description": format!("Forecast length; default the model's horizon ({} ms, {} frames, for the default model). Without `model`, the first model whose horizon covers it answers.", model.horizon_ms(), model.output_n)
                     },
                     "layout": { "type": "string", "enum": ["h36m-17", "h36m-22", "h36m-32", "cmu-25", "cmu-38"], "description": "Inferred from the frame width when absent; cmu-* only for a CMU-Mocap model." },
                     "coordinates": {
@@ -298,7 +304,7 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
                         "items": { "type": ["number", "array"] }
                     },
                     "output_fps": { "type": "integer", "minimum": 1, "maximum": 1000, "description": format!("The forecast's rate; default {}.", model.fps) },
-                    "model": { "type": "string", "description": "The model that must answer (as /v1/models names it)." }
+                    "model": { "type": "string", "description": format!("The model that must answer (as /v1/models names it: {listed}). Without it, the first model that takes the frames' layout and `horizon_ms` answers, else the first model.") }
                 },
                 "oneOf": [ { "required": ["frames"] }, { "required": ["sequences"] } ]
             },
@@ -401,7 +407,7 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
                     "id": { "type": "string" },
                     "parameters": {
                         "type": "object",
-                        "properties": { "horizon_ms": { "type": "integer", "minimum": frame_ms, "maximum": model.horizon_ms(), "multipleOf": frame_ms } }
+                        "properties": { "horizon_ms": { "type": "integer", "minimum": frame_ms, "maximum": horizon_ms, "multipleOf": frame_ms } }
                     },
                     "inputs": { "type": "array", "minItems": 1, "maxItems": 1, "items": tensor("`poses`: [batch, frames, 66 or 96], mm, the last input_n frames observed.") },
                     "outputs": { "type": "array", "items": { "type": "object", "required": ["name"], "properties": { "name": { "type": "string", "enum": ["forecast"] } } } }
@@ -483,7 +489,7 @@ pub fn document(model: &ModelConfig, opts: &ServerOptions) -> Value {
             "title": "posecast",
             "version": env!("CARGO_PKG_VERSION"),
             "description": format!(
-                "Human motion forecasting with TIM-GCN ({}: {} observed frames, {} forecast at {} fps). \
+                "Human motion forecasting with TIM-GCN ({}: {} observed frames, {} forecast at {} fps; served: {listed}). \
                  Every error, including 404 for unknown paths, has the `Error` body.",
                 model.name, model.input_n, model.output_n, model.fps
             )

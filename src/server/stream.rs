@@ -8,7 +8,10 @@
 //!   plus `"every": N` (a forecast every Nth frame, default 1) or `"on_request": true` (only
 //!   when asked), and `"name"` for [`watch`](super::watch)ers to find the session by.
 //!   Checked by [`forecast::check_options`], the same code as `POST /predict`; answered with
-//!   `{"ready": {...}}`, which holds the session's id.
+//!   `{"ready": {...}}`, which holds the session's id and its model's name. The config picks
+//!   the session's model by `POST /predict`'s rule ([`super::models`]) with the config's
+//!   `layout` (the frames have not come yet): a session of 51-value frames on a server whose
+//!   first model takes 22 joints names its `layout` (or its `model`).
 //! - **Frames**: `{"t_ms": 1234.5, "frame": [...]}`. Each is checked on its own by
 //!   [`forecast::check_frame`] and kept in a bounded history: the last 360 ms (`(input_n - 1)`
 //!   frames at 25 fps) and no more. Without `fps` in the config the frames' `t_ms` are their
@@ -16,7 +19,7 @@
 //!   that rate and `t_ms` only labels them.
 //! - **Forecasts**: once the history covers the model's input, a due frame builds the request
 //!   `POST /predict` would get for the history (`frames` plus `timestamps_ms` or `fps`, and the
-//!   config's fields), runs it through [`forecast::prepare`] and the server's shared batcher
+//!   config's fields), runs it through [`forecast::prepare`] and its model's shared batcher
 //!   (frames of every session and `POST /predict` requests forecast in one batch), and answers
 //!   `{"t_ms": ..., "forecast": <POST /predict's response body>}`. `{"type": "forecast_now"}`
 //!   asks for one at once (in either mode).
@@ -61,8 +64,10 @@ use serde_json::json;
 use tokio::sync::{mpsc, watch, Notify, OwnedSemaphorePermit, Semaphore};
 use tokio::task::JoinSet;
 
+use super::models::Model;
 use super::state::{await_batch, submit_batch, AppState};
 use super::watch::{Registry, WatchSender, Watched};
+use crate::config::ModelConfig;
 use crate::forecast::{self, Coordinates, ForecastRequest, ForecastResponse, Layout, RawFrame, RequestError, Timestamps};
 use crate::pose::resample;
 use crate::server::error::ApiError;
@@ -269,7 +274,7 @@ pub(super) async fn stream(
     if st.sessions.stopping() {
         return Err(ApiError::ShuttingDown);
     }
-    if !st.batcher.is_ready() {
+    if !st.models.any_ready() {
         return Err(ApiError::NotReady);
     }
     let Some(permit) = st.sessions.permit() else {
@@ -372,6 +377,8 @@ struct Config {
 
 struct Session {
     st: Arc<AppState>,
+    /// The model that answers: the default until the config picks one.
+    model: Arc<Model>,
     outbox: Arc<Outbox>,
     control: mpsc::Sender<Message>,
     config: Option<Config>,
@@ -393,6 +400,11 @@ struct Session {
     span_ms: f64,
 }
 
+/// The span of a model's input, ms: a session's history must reach back this far.
+fn span_ms(model: &ModelConfig) -> f64 {
+    ((model.input_n - 1) as u32 * model.frame_ms()) as f64
+}
+
 /// Frames a history in timestamp mode holds at most: the span at 1000 fps, the fastest rate a
 /// request may give.
 fn history_cap(span_ms: f64) -> usize {
@@ -401,11 +413,12 @@ fn history_cap(span_ms: f64) -> usize {
 
 impl Session {
     fn new(st: Arc<AppState>, outbox: Arc<Outbox>, control: mpsc::Sender<Message>) -> Self {
-        let m = &st.model;
-        let span_ms = ((m.input_n - 1) as u32 * m.frame_ms()) as f64;
+        let model = st.models.default_model().clone();
+        let span_ms = span_ms(&model.config);
         let rate = RateLimit::new(st.opts.session_max_fps);
         Session {
             st,
+            model,
             outbox,
             control,
             config: None,
@@ -508,7 +521,7 @@ impl Session {
                     match t {
                         Some(t) => self.forecast(t),
                         None => self.send_error(
-                            StreamError::Request(RequestError::TooFewFrames { sequence: 0, found: 0, needed: self.st.model.input_n }),
+                            StreamError::Request(RequestError::TooFewFrames { sequence: 0, found: 0, needed: self.model.config.input_n }),
                             None,
                         ),
                     }
@@ -538,27 +551,42 @@ impl Session {
             (_, Some(true)) => Schedule::OnRequest,
             (every, _) => Schedule::Every(every.unwrap_or(1)),
         };
-        let model = &self.st.model;
-        let options = forecast::check_options(&self.request(&c, Vec::new(), Vec::new()), model)?;
+        // The model is picked as for `POST /predict`, from the config's layout (the frames
+        // have not come yet).
+        let request = self.request(&c, Vec::new(), Vec::new());
+        let picked = self.st.models.pick_for(&request, c.layout)?.clone();
+        let model = &picked.config;
+        let options = forecast::check_options(&request, model)?;
         if let Some(l) = c.layout {
             forecast::check_layout(l, model)?;
         }
+        if !picked.batcher.is_ready() {
+            return Err(StreamError::Api(ApiError::NotReady));
+        }
+        let span_ms = span_ms(model);
         // The config as sent (it parsed as a config, so as JSON), for the watchers.
         let as_sent = serde_json::from_str(text).unwrap_or(serde_json::Value::Null);
-        let watched = self.st.sessions.registry.register(c.name.clone(), as_sent).map_err(|e| StreamError::InvalidConfig(e.to_string()))?;
+        let watched = self
+            .st
+            .sessions
+            .registry
+            .register(c.name.clone(), &model.name, as_sent)
+            .map_err(|e| StreamError::InvalidConfig(e.to_string()))?;
         let ready = json!({ "ready": {
             "session": watched.id().to_string(),
             "name": watched.name(),
             "model": model.name,
             "input_n": model.input_n,
-            "history_ms": self.span_ms,
-            "frames_needed": c.fps.map(|fps| resample::frames_needed(self.span_ms, fps)),
+            "history_ms": span_ms,
+            "frames_needed": c.fps.map(|fps| resample::frames_needed(span_ms, fps)),
             "horizon_ms": options.horizon_frames as u32 * model.frame_ms(),
             "output_fps": options.output_fps,
             "every": match schedule { Schedule::Every(n) => Some(n), Schedule::OnRequest => None },
             "on_request": schedule == Schedule::OnRequest,
         }});
         self.layout = c.layout;
+        self.span_ms = span_ms;
+        self.model = picked;
         self.config = Some(Config { request: c, schedule });
         self.watched = Some(watched);
         Ok(ready)
@@ -584,7 +612,7 @@ impl Session {
         if !t.is_finite() {
             return self.send_error(StreamError::Timestamp("`t_ms` must be a finite number".into()), None);
         }
-        let layout = match forecast::check_frame(&f.frame, self.layout, &self.st.model) {
+        let layout = match forecast::check_frame(&f.frame, self.layout, &self.model.config) {
             Ok(l) => l,
             Err(e) => return self.send_error(StreamError::Request(e), Some(t)),
         };
@@ -667,14 +695,14 @@ impl Session {
         }
     }
 
-    /// Put `request` into the shared batcher; its answer goes to the outbox.
+    /// Put `request` into its model's shared batcher; its answer goes to the outbox.
     fn start(&mut self, t_ms: f64, request: ForecastRequest) {
-        let incoming = self.st.batcher.incoming();
-        let prepared = match forecast::prepare(request, &self.st.model, 1) {
+        let incoming = self.model.batcher.incoming();
+        let prepared = match forecast::prepare(request, &self.model.config, 1) {
             Ok(p) => p,
             Err(e) => return self.send_error(StreamError::Request(e), Some(t_ms)),
         };
-        let reply = submit_batch(&self.st, prepared.batch_input(), 1);
+        let reply = submit_batch(&self.st, &self.model, prepared.batch_input(), 1);
         drop(incoming);
         let reply = match reply {
             Ok(r) => r,
@@ -682,12 +710,12 @@ impl Session {
         };
         self.started += 1;
         let seq = self.started;
-        let (st, outbox, control) = (self.st.clone(), self.outbox.clone(), self.control.clone());
+        let (st, model, outbox, control) = (self.st.clone(), self.model.clone(), self.outbox.clone(), self.control.clone());
         let watchers: Option<WatchSender> = self.watched.as_ref().map(Watched::sender);
         self.in_flight.spawn(async move {
             let answer = async {
                 let out = await_batch(reply).await?;
-                let response = prepared.response(&st.model, &[out.as_slice()])?;
+                let response = prepared.response(&model.config, &[out.as_slice()])?;
                 serde_json::to_string(&ForecastMessage { t_ms, forecast: &response })
                     .map_err(|e| StreamError::Api(ApiError::Internal(format!("serialising the forecast: {e}"))))
             };
@@ -714,7 +742,7 @@ mod tests {
 
     #[test]
     fn the_outbox_keeps_the_newest_and_counts_the_rest() {
-        let m = Metrics::new(&crate::config::ModelConfig::paper(10, 25), 1);
+        let m = Metrics::new();
         let o = Outbox::new();
         o.put(1, "a".into(), &m);
         o.put(3, "c".into(), &m);

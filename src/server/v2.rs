@@ -2,21 +2,24 @@
 //! speak), beside the posecast API and through the same batcher.
 //!
 //! - `GET /v2`, `/v2/health/live`, `/v2/health/ready`: server metadata and health.
-//! - `GET /v2/models/{model_name}`, `/v2/models/{model_name}/ready`: the model's metadata
-//!   (one input `poses` [B, T, 66], one output `forecast` [B, output_n, 66]) and readiness.
+//! - `GET /v2/models/{model_name}`, `/v2/models/{model_name}/ready`: a served model's
+//!   metadata (one input `poses` [B, T, 66], one output `forecast` [B, output_n, 66]) and
+//!   readiness; every served model has its own, a name not served is 404.
 //! - `POST /v2/models/{model_name}/infer`: tensors in, tensors out. The input becomes a
 //!   [`ForecastRequest`] with `sequences` and goes through [`forecast::prepare`], so it is
 //!   validated exactly as `POST /predict` is (a frame may also hold 96 values, all 32
 //!   joints, and the output then has 96 too); `parameters.horizon_ms` shortens the forecast.
 //!   Its body is checked and parsed by the `InferBody` extractor, the path's model name by
-//!   `ServedModel` (also on the metadata routes), so the handlers only answer.
+//!   `ModelInPath` (also on the metadata routes), so the handlers only answer. The path names
+//!   the model; the body's deadline and limit are `POST /predict`'s, through the same code
+//!   ([`read_body`]).
 //!
 //! Policy: tensors travel as JSON (`data`, flat row-major or nested). Triton's binary tensor
 //! extension is refused with a clear 415 rather than misread; a requested output's
 //! `binary_data` parameter is ignored and the output is answered as JSON, which the protocol
 //! allows and the clients read. Errors are [`ApiError`]s with their usual statuses, in the
-//! protocol's body `{"error": "message"}` ([`V2Error`]). There is one model and one version
-//! (`1`); the versioned paths are not served.
+//! protocol's body `{"error": "message"}` ([`V2Error`]). Each model has one version (`1`);
+//! the versioned paths are not served.
 
 use std::sync::Arc;
 
@@ -31,6 +34,7 @@ use serde_json::{json, Map, Value};
 use super::batcher::IncomingGuard;
 use super::body::{json_content_type, offload, read_body, to_json, JsonBytes, OFFLOAD_BODY_BYTES, OFFLOAD_SEQUENCES};
 use super::error::{ApiError, V2Error};
+use super::models::Model;
 use super::state::{run_batch, AppState};
 use crate::data::skeleton::{CMU, H36M};
 use crate::forecast::{self, ForecastRequest, Prepared, RequestError};
@@ -78,34 +82,34 @@ pub(super) async fn live() -> Json<Value> {
     Json(json!({ "live": true }))
 }
 
+/// Ready once every model is.
 pub(super) async fn ready(State(st): State<Arc<AppState>>) -> Result<Json<Value>, V2Error> {
-    if st.batcher.is_ready() {
+    if st.models.all_ready() {
         Ok(Json(json!({ "ready": true })))
     } else {
         Err(ApiError::NotReady.into())
     }
 }
 
-/// The `{model_name}` of a `/v2/models/...` path, which must be the served model's name
-/// (else 404 `model_not_found` naming both).
-pub(super) struct ServedModel(String);
+/// The served model a `/v2/models/{model_name}/...` path names (else 404 `model_not_found`
+/// naming every served model).
+pub(super) struct ModelInPath(Arc<Model>);
 
-impl FromRequestParts<Arc<AppState>> for ServedModel {
+impl FromRequestParts<Arc<AppState>> for ModelInPath {
     /// A path that does not decode keeps axum's answer; a wrong name is a [`V2Error`].
     type Rejection = Response;
 
     async fn from_request_parts(parts: &mut Parts, st: &Arc<AppState>) -> Result<Self, Response> {
         let Path(name) = Path::<String>::from_request_parts(parts, st).await.map_err(IntoResponse::into_response)?;
-        if name == st.model.name {
-            Ok(ServedModel(name))
-        } else {
-            Err(V2Error(ApiError::ModelNotFound { found: name, served: st.model.name.clone() }).into_response())
+        match st.models.get(&name) {
+            Some(model) => Ok(ModelInPath(model.clone())),
+            None => Err(V2Error(ApiError::ModelNotFound { found: name, served: st.models.names() }).into_response()),
         }
     }
 }
 
-pub(super) async fn model_metadata(State(st): State<Arc<AppState>>, _: ServedModel) -> Json<Value> {
-    let m = &st.model;
+pub(super) async fn model_metadata(ModelInPath(model): ModelInPath) -> Json<Value> {
+    let m = &model.config;
     let (model_dim, full_dim) = (m.skeleton.model_dim(), m.skeleton.full_dim());
     // -1: any size. Frames may also hold full_dim values; the metadata names the model's own.
     Json(json!({
@@ -123,9 +127,9 @@ pub(super) async fn model_metadata(State(st): State<Arc<AppState>>, _: ServedMod
     }))
 }
 
-pub(super) async fn model_ready(State(st): State<Arc<AppState>>, ServedModel(name): ServedModel) -> Result<Json<Value>, V2Error> {
-    if st.batcher.is_ready() {
-        Ok(Json(json!({ "name": name, "ready": true })))
+pub(super) async fn model_ready(ModelInPath(model): ModelInPath) -> Result<Json<Value>, V2Error> {
+    if model.batcher.is_ready() {
+        Ok(Json(json!({ "name": model.config.name, "ready": true })))
     } else {
         Err(ApiError::NotReady.into())
     }
@@ -203,24 +207,34 @@ fn to_forecast_request(req: InferRequest) -> Result<ForecastRequest, ApiError> {
     Ok(ForecastRequest { sequences: Some(sequences), horizon_ms: horizon_ms.map(f64::from), ..Default::default() })
 }
 
-/// An `infer` body, checked and parsed, in this order: no binary tensors (415), a content
-/// type, when sent, of JSON (415; Triton's clients send none), the model ready (503), the
-/// body within `--max-body-bytes` (413), then the protocol's request (400, 422) and its
-/// tensor as a posecast request, validated as `POST /predict`'s.
+/// An `infer` body, checked and parsed, in this order: the path's model served (404), no
+/// binary tensors (415), a content type, when sent, of JSON (415; Triton's clients send
+/// none), the model ready (503), the body within `--max-body-bytes` (413) and
+/// `--body-read-timeout-s` (408), then the protocol's request (400, 422) and its tensor as a
+/// posecast request, validated as `POST /predict`'s.
 pub(super) struct InferBody {
+    model: Arc<Model>,
     /// The request's `id`, echoed in the response.
     id: Option<String>,
     prepared: Prepared,
-    /// Counts the request as on its way to the batcher until dropped, once submitted.
+    /// Counts the request as on its way to the batcher from the moment its body is in (a
+    /// stalled upload holds up no batch) until dropped, once submitted.
     incoming: IncomingGuard,
 }
 
 impl FromRequest<Arc<AppState>> for InferBody {
-    type Rejection = V2Error;
+    type Rejection = Response;
 
-    async fn from_request(req: Request, st: &Arc<AppState>) -> Result<Self, V2Error> {
-        // Counted from here until submitted, so the batcher knows this request is coming.
-        let incoming = st.batcher.incoming();
+    async fn from_request(req: Request, st: &Arc<AppState>) -> Result<Self, Response> {
+        let (mut parts, body) = req.into_parts();
+        let ModelInPath(model) = ModelInPath::from_request_parts(&mut parts, st).await?;
+        let req = Request::from_parts(parts, body);
+        Self::read(req, st, model).await.map_err(IntoResponse::into_response)
+    }
+}
+
+impl InferBody {
+    async fn read(req: Request, st: &Arc<AppState>, model: Arc<Model>) -> Result<Self, V2Error> {
         let headers = req.headers();
         if headers.contains_key("inference-header-content-length") {
             return Err(ApiError::UnsupportedMediaType(
@@ -231,35 +245,33 @@ impl FromRequest<Arc<AppState>> for InferBody {
         if let Some(ct) = headers.get(header::CONTENT_TYPE) {
             json_content_type(ct)?;
         }
-        if !st.batcher.is_ready() {
+        if !model.batcher.is_ready() {
             return Err(ApiError::NotReady.into());
         }
-        let body = read_body(req, st.opts.max_body_bytes).await?;
-        let s = st.clone();
+        let body = read_body(req, &st.opts).await?;
+        let incoming = model.batcher.incoming();
+        let (m, max_sequences) = (model.clone(), st.opts.max_sequences);
         let (id, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
-            let req: InferRequest = serde_json::from_slice(&body).map_err(|e| match e.classify() {
-                serde_json::error::Category::Data => RequestError::InvalidRequest(e.to_string()),
-                _ => RequestError::MalformedJson(e.to_string()),
-            })?;
+            let req: InferRequest = forecast::read_json(&body)?;
             let id = req.id.clone();
-            let prepared = forecast::prepare(to_forecast_request(req)?, &s.model, s.opts.max_sequences)?;
+            let prepared = forecast::prepare(to_forecast_request(req)?, &m.config, max_sequences)?;
             Ok((id, prepared))
         })
         .await??;
-        Ok(InferBody { id, prepared, incoming })
+        Ok(InferBody { model, id, prepared, incoming })
     }
 }
 
 /// `POST /v2/models/{model_name}/infer`: the `forecast` tensor for the `poses` tensor.
-pub(super) async fn infer(State(st): State<Arc<AppState>>, _: ServedModel, body: InferBody) -> Result<JsonBytes, V2Error> {
-    let InferBody { id, prepared, incoming } = body;
+pub(super) async fn infer(State(st): State<Arc<AppState>>, body: InferBody) -> Result<JsonBytes, V2Error> {
+    let InferBody { model, id, prepared, incoming } = body;
     let sequences = prepared.sequences.len();
     let input = prepared.batch_input();
     // Released before submitting, so the batcher never waits for the job it just received.
     drop(incoming);
-    let out = run_batch(&st, input, sequences).await?;
+    let out = run_batch(&st, &model, input, sequences).await?;
     let json = offload(sequences > OFFLOAD_SEQUENCES, move || -> Result<JsonBytes, ApiError> {
-        let m = &st.model;
+        let m = &model.config;
         let outputs: Vec<&[f32]> = out.chunks(m.nodes * m.seq_len()).collect();
         let response = prepared.response(m, &outputs)?;
         let seqs = response.sequences.unwrap_or_default();
@@ -291,7 +303,7 @@ mod tests {
     use crate::server::Server;
 
     fn infer_request(headers: &[(&str, &str)], body: String) -> Request {
-        let mut req = Request::builder().method("POST").uri("/v2/models/x/infer");
+        let mut req = Request::builder().method("POST").uri("/v2/models/tim-h36m-10-25/infer");
         for (k, v) in headers {
             req = req.header(*k, *v);
         }
@@ -300,7 +312,8 @@ mod tests {
 
     /// The extractor's answer: the number of sequences and the id, or the error's (status, code).
     async fn extract(s: &Server, headers: &[(&str, &str)], body: String) -> Result<(usize, Option<String>), (u16, &'static str)> {
-        match InferBody::from_request(infer_request(headers, body), &s.state).await {
+        let model = s.state.models.default_model().clone();
+        match InferBody::read(infer_request(headers, body), &s.state, model).await {
             Ok(b) => Ok((b.prepared.sequences.len(), b.id)),
             Err(V2Error(e)) => Err((e.status().as_u16(), e.code())),
         }

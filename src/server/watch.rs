@@ -6,7 +6,7 @@
 //! exchanges (`{"t_ms", "frame"}` and `{"t_ms", "forecast"}`).
 //!
 //! - **Listing**: `GET /v1/stream/sessions` gives every configured session: its id, the name
-//!   its config gave (`"name"`, optional), its config, the layout of its frames, how many frames
+//!   its config gave (`"name"`, optional), its model, its config, the layout of its frames, how many frames
 //!   it has taken, its watchers, and how long it has been open.
 //! - **Watching**: `GET /v1/stream/watch/{session}` (a WebSocket upgrade; `{session}` is the id
 //!   the session's `ready` message gave, or its name) answers
@@ -61,6 +61,8 @@ struct RegistryInner {
 pub struct Entry {
     id: u64,
     name: Option<String>,
+    /// The name of the model that answers the session.
+    model: String,
     config: Value,
     opened: Instant,
     frames: AtomicU64,
@@ -73,6 +75,7 @@ impl Entry {
         json!({
             "session": self.id.to_string(),
             "name": self.name,
+            "model": self.model,
             "config": self.config,
             "layout": *lock(&self.layout),
             "frames": self.frames.load(Ordering::Relaxed),
@@ -98,8 +101,9 @@ pub enum NameError {
 }
 
 impl Registry {
-    /// Register a configured session; it is listed and watchable until the handle drops.
-    pub fn register(self: &Arc<Self>, name: Option<String>, config: Value) -> Result<Watched, NameError> {
+    /// Register a configured session answered by `model`; it is listed and watchable until
+    /// the handle drops.
+    pub fn register(self: &Arc<Self>, name: Option<String>, model: &str, config: Value) -> Result<Watched, NameError> {
         if let Some(n) = &name {
             let valid_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-');
             if n.is_empty() || n.len() > MAX_NAME_LEN || !n.chars().all(valid_char) || n.chars().all(|c| c.is_ascii_digit()) {
@@ -117,6 +121,7 @@ impl Registry {
         let entry = Arc::new(Entry {
             id,
             name,
+            model: model.to_string(),
             config,
             opened: Instant::now(),
             frames: AtomicU64::new(0),
@@ -240,7 +245,7 @@ async fn run(st: Arc<AppState>, socket: WebSocket, entry: Arc<Entry>, mut rx: br
         "session": entry.id.to_string(),
         "name": entry.name,
         "config": entry.config,
-        "model": st.model.name,
+        "model": entry.model,
         "layout": *lock(&entry.layout),
     }});
     let mut close = None;
@@ -290,10 +295,11 @@ pub(super) fn openapi_operations(error: &dyn Fn(&str, &[u16], bool) -> Value) ->
             "content": { "application/json": { "schema": {
                 "type": "object", "required": ["sessions"],
                 "properties": { "sessions": { "type": "array", "items": {
-                    "type": "object", "required": ["session", "name", "config", "layout", "frames", "watchers", "open_s"],
+                    "type": "object", "required": ["session", "name", "model", "config", "layout", "frames", "watchers", "open_s"],
                     "properties": {
                         "session": { "type": "string" },
                         "name": { "type": ["string", "null"] },
+                        "model": { "type": "string" },
                         "config": { "type": "object" },
                         "layout": { "type": ["string", "null"] },
                         "frames": { "type": "integer", "minimum": 0 },
@@ -332,25 +338,25 @@ mod tests {
     #[test]
     fn names_are_checked_and_unique_and_free_again_once_the_session_ends() {
         let r = Arc::new(Registry::default());
-        let a = r.register(Some("robot-1".into()), json!({})).unwrap();
-        assert!(matches!(r.register(Some("robot-1".into()), json!({})), Err(NameError::InUse(_))));
+        let a = r.register(Some("robot-1".into()), "m", json!({})).unwrap();
+        assert!(matches!(r.register(Some("robot-1".into()), "m", json!({})), Err(NameError::InUse(_))));
         for bad in ["", "12", "a b", "é", &"x".repeat(MAX_NAME_LEN + 1)] {
-            assert!(matches!(r.register(Some(bad.into()), json!({})), Err(NameError::Invalid)), "{bad:?}");
+            assert!(matches!(r.register(Some(bad.into()), "m", json!({})), Err(NameError::Invalid)), "{bad:?}");
         }
-        let b = r.register(None, json!({"fps": 30})).unwrap();
+        let b = r.register(None, "m", json!({"fps": 30})).unwrap();
         assert_ne!(a.id(), b.id());
         assert_eq!(r.find("robot-1").map(|e| e.id), Some(a.id()));
         assert_eq!(r.find(&b.id().to_string()).map(|e| e.id), Some(b.id()));
         assert_eq!(r.list().len(), 2);
         drop(a);
         assert!(r.find("robot-1").is_none());
-        assert!(r.register(Some("robot-1".into()), json!({})).is_ok());
+        assert!(r.register(Some("robot-1".into()), "m", json!({})).is_ok());
     }
 
     #[test]
     fn a_session_without_watchers_builds_no_messages_and_a_lagging_watcher_skips_ahead() {
         let r = Arc::new(Registry::default());
-        let w = r.register(None, json!({})).unwrap();
+        let w = r.register(None, "m", json!({})).unwrap();
         w.frame("h36m-32", || unreachable!("no watcher, no message"));
         let mut rx = w.entry.tx.subscribe();
         for k in 0..WATCH_CAPACITY + 5 {

@@ -8,6 +8,7 @@ use std::time::Duration;
 use posecast::backend::Backend;
 use posecast::client::{Connection, HttpUrl};
 use posecast::server::batcher::Fallback;
+use posecast::server::models::ModelBackend;
 use posecast::server::{Server, ServerOptions};
 use posecast::ModelWeights;
 use tokio::net::TcpListener;
@@ -131,9 +132,14 @@ impl TestServer {
     /// Serve `backend` with `opts`; `warm`: warm it up first (else `/readyz` answers 503 until
     /// the test calls `server.warm_up()`).
     pub async fn start(backend: Box<dyn Backend>, fallback: Option<Fallback>, opts: ServerOptions, warm: bool) -> Self {
+        Self::start_models(vec![ModelBackend { backend, fallback }], opts, warm).await
+    }
+
+    /// Serve several models, the first the default ([`Server::with_models`]).
+    pub async fn start_models(backends: Vec<ModelBackend>, opts: ServerOptions, warm: bool) -> Self {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
-        let server = Server::new(backend, fallback, opts).unwrap();
+        let server = Server::with_models(backends, opts).unwrap();
         if warm {
             server.warm_up().await.unwrap();
         }
