@@ -15,6 +15,7 @@ use posecast::backend::{Backend, BackendError, RunningKind};
 use posecast::client::{Connection, HttpResponse, HttpUrl};
 use posecast::config::ModelConfig;
 use posecast::server::batcher::Fallback;
+use posecast::server::models::ModelBackend;
 use posecast::server::ServerOptions;
 use posecast::{forecast, CpuBackend, ModelWeights};
 use serde_json::{json, Value};
@@ -828,7 +829,7 @@ async fn metrics_are_valid_prometheus_text_with_every_series() {
         assert!(families.contains(f), "{f} missing:\n{m}");
     }
     assert!(m.contains("# TYPE posecast_forward_duration_seconds histogram"));
-    assert!(m.contains("posecast_batch_size_bucket{le=\"+Inf\"} 2"), "{m}");
+    assert!(m.contains("posecast_batch_size_bucket{model=\"tim-h36m-10-25\",le=\"+Inf\"} 2"), "{m}");
     assert_eq!(sample(&m, "posecast_http_requests_total", &[("route", "/predict"), ("method", "POST"), ("status", "200")]), Some(1.0));
     assert_eq!(sample(&m, "posecast_http_requests_total", &[("route", "/predict"), ("status", "400")]), Some(1.0));
     assert_eq!(sample(&m, "posecast_http_request_duration_seconds_count", &[("route", "/predict")]), Some(2.0));
@@ -1435,9 +1436,14 @@ async fn a_non_finite_forecast_is_a_422_never_nulls() {
 
 /// `posecast serve --backend cpu --weights FILE` on a free loopback port, ready; its URL.
 fn serve_weights(weights: &std::path::Path) -> (std::process::Child, HttpUrl) {
+    serve_args(&["--weights", weights.to_str().unwrap()])
+}
+
+/// `posecast serve --backend cpu` with `args` on a free loopback port, listening; its URL.
+fn serve_args(args: &[&str]) -> (std::process::Child, HttpUrl) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_posecast"))
-        .args(["serve", "--backend", "cpu", "--addr", "127.0.0.1:0", "--log-format", "json", "--weights"])
-        .arg(weights)
+        .args(["serve", "--backend", "cpu", "--addr", "127.0.0.1:0", "--log-format", "json"])
+        .args(args)
         .env("RUST_LOG", "info")
         .stderr(Stdio::piped())
         .stdout(Stdio::null())
@@ -1540,4 +1546,203 @@ fn the_binary_answers_as_the_authors_code_does_and_serves_the_shipped_weights() 
     assert!(worst < 1e-3, "HTTP vs library forecast of the shipped weights: {worst} mm");
     assert!(model_err < 0.8 * zero_err, "shipped weights {model_err:.1} mm vs zero velocity {zero_err:.1} mm (22 joints, 40-1000 ms)");
     eprintln!("shipped weights over HTTP, walking windows: {model_err:.2} mm vs zero velocity {zero_err:.2} mm");
+}
+
+// ---------------------------------------------------------------------------------------
+// Several models
+
+/// The paper's 10 -> 10 model on its own random weights, served first, and the 10 -> 25 one.
+fn short_weights() -> &'static ModelWeights {
+    static W: OnceLock<ModelWeights> = OnceLock::new();
+    W.get_or_init(|| ModelWeights::random(&ModelConfig::paper(10, 10), 7))
+}
+
+async fn two_models(o: ServerOptions) -> TestServer {
+    logs();
+    let backends = [short_weights(), weights()]
+        .into_iter()
+        .map(|w| ModelBackend { backend: Box::new(CpuBackend::new(w)) as Box<dyn Backend>, fallback: None })
+        .collect();
+    TestServer::start_models(backends, o, true).await
+}
+
+/// What `posecast predict` answers for `body` with `w`.
+fn expected_by(w: &ModelWeights, body: &str) -> Value {
+    let b = CpuBackend::new(w);
+    let p = forecast::parse_request(body.as_bytes(), b.config(), usize::MAX).unwrap();
+    serde_json::to_value(forecast::forecast(&b, &p).unwrap()).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_models_answer_by_name_else_by_layout_and_horizon() {
+    let s = two_models(opts()).await;
+    let (short, long) = ("tim-h36m-10-10", "tim-h36m-10-25");
+    let frames = sequence(11, 10, 66);
+    let body = |extra: Value| {
+        let mut b = json!({ "frames": frames });
+        b.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
+        b.to_string()
+    };
+    // (body, the model that must answer it, its weights)
+    let cases = [
+        (body(json!({ "model": short })), short, short_weights()),
+        (body(json!({ "model": long })), long, weights()),
+        (body(json!({ "model": long, "horizon_ms": 400 })), long, weights()),
+        // No name: the first model whose horizon covers the request's.
+        (body(json!({ "horizon_ms": 1000 })), long, weights()),
+        (body(json!({ "horizon_ms": 400 })), short, short_weights()),
+        (body(json!({})), short, short_weights()),
+        (json!({ "sequences": [sequence(12, 10, 96)], "horizon_ms": 560 }).to_string(), long, weights()),
+    ];
+    for (b, name, w) in &cases {
+        let r = s.post(b.clone()).await;
+        assert_eq!(r.status, 200, "{b}: {}", r.text());
+        let got = r.json().unwrap();
+        assert_eq!(got["model"], *name, "{b}");
+        assert_close(&got, &expected_by(w, b), 1e-5, name);
+    }
+    // The two models really differ: the same frames, two forecasts.
+    assert_ne!(expected_by(short_weights(), &cases[0].0)["frames"], expected_by(weights(), &cases[2].0)["frames"]);
+    // A name not served lists both; a horizon no model covers is the first model's error.
+    let r = s.post(body(json!({ "model": "tim-h36m-10-50" }))).await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (422, "unknown_model"));
+    let message = r.json().unwrap()["error"]["message"].as_str().unwrap().to_string();
+    assert!(message.contains(&format!("`{short}`, `{long}`")), "{message}");
+    let r = s.post(body(json!({ "horizon_ms": 1040 }))).await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (422, "bad_horizon"));
+    assert!(r.text().contains("up to 400"), "the first model's error: {}", r.text());
+    // 51-value frames: no model takes H36M-17, so the first one's answer, as with one model.
+    let r = s.post(json!({ "frames": sequence(13, 10, 51) }).to_string()).await;
+    assert_eq!((r.status.as_u16(), error_code(&r).as_str()), (422, "layout_needs_model"));
+
+    // Listing: both, the default first, each as the one-model server lists its model.
+    let listed = s.get("/v1/models").await.json().unwrap();
+    let names: Vec<&str> = listed["models"].as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap()).collect();
+    assert_eq!(names, [short, long]);
+    let horizons: Vec<u64> = listed["models"].as_array().unwrap().iter().map(|m| m["horizon_ms"].as_u64().unwrap()).collect();
+    assert_eq!(horizons, [400, 1000]);
+    assert!(listed["models"].as_array().unwrap().iter().all(|m| m["backend"] == "cpu" && m["frame_layouts"].is_array()));
+    assert_eq!(s.get("/readyz").await.status, 200);
+    let doc = s.get("/openapi.json").await.json().unwrap();
+    let enumerated = &doc["paths"]["/v2/models/{model_name}"]["get"]["parameters"];
+    assert!(enumerated.to_string().contains(short) && enumerated.to_string().contains(long), "{enumerated}");
+
+    // Metrics: every batcher series per model. Seven forecasts above (plus a warm-up each).
+    let m = s.metrics().await;
+    check_prometheus_text(&m);
+    let forecasts = |model: &str| sample(&m, "posecast_forecasts_total", &[("model", model)]);
+    assert_eq!((forecasts(short), forecasts(long)), (Some(4.0), Some(5.0)), "{m}");
+    for model in [short, long] {
+        for series in
+            ["posecast_batch_size_count", "posecast_forward_duration_seconds_count", "posecast_queue_depth", "posecast_queue_capacity"]
+        {
+            assert!(sample(&m, series, &[("model", model)]).is_some(), "{series} of {model}:\n{m}");
+        }
+        assert_eq!(sample(&m, "posecast_backend_info", &[("model", model), ("backend", "cpu")]), Some(1.0));
+        assert_eq!(sample(&m, "posecast_model_info", &[("name", model)]), Some(1.0));
+    }
+    assert_eq!(sample(&m, "posecast_ready", &[]), Some(1.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn v2_serves_each_model_under_its_name() {
+    let s = two_models(opts()).await;
+    let seqs = vec![sequence(21, 10, 66), sequence(22, 10, 66)];
+    for (name, w, horizon) in [("tim-h36m-10-10", short_weights(), 10), ("tim-h36m-10-25", weights(), 25)] {
+        let meta = s.get(&format!("/v2/models/{name}")).await;
+        assert_eq!(meta.status, 200);
+        assert_eq!(meta.json().unwrap()["outputs"][0]["shape"], json!([-1, horizon, 66]));
+        assert_eq!(s.get(&format!("/v2/models/{name}/ready")).await.json().unwrap(), json!({ "name": name, "ready": true }));
+        let r = infer(&s, name, infer_body(&seqs, json!({}))).await;
+        assert_eq!(r.status, 200, "{}", r.text());
+        let v = r.json().unwrap();
+        assert_eq!((v["model_name"].as_str(), &v["outputs"][0]["shape"]), (Some(name), &json!([2, horizon, 66])));
+        let want = expected_by(w, &json!({ "sequences": seqs }).to_string());
+        let flat: Vec<Value> = want["sequences"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|s| s.as_array().unwrap().iter())
+            .flat_map(|f| f.as_array().unwrap().clone())
+            .collect();
+        assert_close(&v["outputs"][0]["data"], &Value::Array(flat), 1e-5, name);
+    }
+    let r = s.get("/v2/models/tim-h36m-10-50").await;
+    assert_eq!(r.status, 404);
+    let message = v2_error(&r);
+    assert!(message.contains("`tim-h36m-10-10`, `tim-h36m-10-25`"), "{message}");
+    let r = infer(&s, "tim-h36m-10-50", infer_body(&seqs, json!({}))).await;
+    assert_eq!(r.status, 404, "{}", r.text());
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_v2_upload_gets_408_within_the_body_deadline() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    // As the POST /predict test: a stalled upload holds up no batch, and is cut off in time.
+    let o = ServerOptions { max_delay: Duration::from_secs(10), body_read_timeout: Duration::from_secs(3), ..opts() };
+    let s = TestServer::cpu(o).await;
+    let name = s.server.model().name.clone();
+    let stream = tokio::net::TcpStream::connect(s.url.addr).await.unwrap();
+    let (mut rd, mut wr) = stream.into_split();
+    let body = infer_body(&[sequence(31, 10, 66)], json!({}));
+    let head =
+        format!("POST /v2/models/{name}/infer HTTP/1.1\r\nhost: t\r\nexpect: 100-continue\r\ncontent-length: {}\r\n\r\n", body.len());
+    let started = Instant::now();
+    wr.write_all(head.as_bytes()).await.unwrap();
+    let mut buf = vec![0u8; 4096];
+    let n = rd.read(&mut buf).await.unwrap();
+    assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 100"), "{:?}", String::from_utf8_lossy(&buf[..n]));
+    wr.write_all(&body.as_bytes()[..100]).await.unwrap();
+    let t = Instant::now();
+    let r = s.post(single(6)).await;
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert!(t.elapsed() < Duration::from_secs(5), "a forward waited {:?} for a stalled v2 upload", t.elapsed());
+    let mut got = Vec::new();
+    tokio::time::timeout(Duration::from_secs(20), rd.read_to_end(&mut got)).await.expect("answered").ok();
+    let waited = started.elapsed();
+    let r = RawResponse::parse(&got).unwrap_or_else(|| panic!("{:?}", String::from_utf8_lossy(&got)));
+    assert_eq!(r.status, 408);
+    // The protocol's body, naming the flag.
+    let message = r.json()["error"].as_str().map(str::to_string).unwrap_or_default();
+    assert!(message.contains("--body-read-timeout-s"), "{}", String::from_utf8_lossy(&r.body));
+    assert!(r.head.contains("connection: close"), "{}", r.head);
+    assert!(waited >= Duration::from_millis(2900) && waited < Duration::from_secs(15), "408 after {waited:?}");
+    s.stop().await;
+}
+
+#[test]
+fn the_binary_serves_several_weight_files_or_a_directory() {
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/weights");
+    let (a, b) = (format!("{shipped}/tim-h36m-10-10.safetensors"), format!("{shipped}/tim-h36m-10-25.safetensors"));
+    for args in [vec!["--weights", a.as_str(), "--weights", b.as_str()], vec!["--weights", shipped]] {
+        let (child, url) = serve_args(&args);
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let names = rt.block_on(async {
+            let mut c = Connection::open(&url).await.unwrap();
+            wait_for_ready(&mut c).await;
+            let listed = c.get("/v1/models", &[]).await.unwrap().json().unwrap();
+            let body = json!({ "frames": sequence(41, 10, 66), "horizon_ms": 1000 }).to_string();
+            let r = c.post_json("/predict", &[], body).await.unwrap();
+            assert_eq!(r.json().unwrap()["model"], "tim-h36m-10-25", "{}", r.text());
+            listed["models"].as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap().to_string()).collect::<Vec<_>>()
+        });
+        assert_eq!(names, ["tim-h36m-10-10", "tim-h36m-10-25"], "{args:?}");
+        stop_child(child);
+    }
+    // A directory without weight files, and two files of one model, stop it at start.
+    let empty = std::env::temp_dir().join(format!("posecast-no-weights-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_posecast")).args(["serve", "--addr", "127.0.0.1:0", "--weights"]).arg(&empty).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains(&empty.display().to_string()) && err.contains("no *.safetensors"), "{err}");
+    std::fs::remove_dir_all(&empty).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_posecast"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--weights", &b, "--weights", &b])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("tim-h36m-10-25") && err.contains("its own name"), "{err}");
 }

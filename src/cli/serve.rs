@@ -1,6 +1,12 @@
 //! `posecast serve`: the flags of the HTTP server (each also an environment variable, for
 //! containers), their checks, and the process around [`Server`]: weights, backend, listener,
 //! warm-up, and the shutdown on SIGTERM/SIGINT with a bounded drain.
+//!
+//! `--weights` names one weight file (the default, or `POSECAST_WEIGHTS`), is repeated for
+//! several, or names a directory (every `*.safetensors` in it, sorted by file name): each
+//! file is one served model, in that order, the first the default (see
+//! [`posecast::server::models`] for which model answers a request). Every model gets its own
+//! backend of `--backend` (a GPU one with the CPU as its fallback) and its own batcher.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -12,6 +18,8 @@ use posecast::backend::{self, Backend, BackendKind, RunningKind};
 use posecast::config::ModelConfig;
 use posecast::server::batcher::Fallback;
 use posecast::server::demo::DemoSet;
+use posecast::server::models::ModelBackend;
+use posecast::server::options::{DurationRange, BODY_READ_TIMEOUT, HEADER_READ_TIMEOUT, IDLE_TIMEOUT, MAX_DELAY, SESSION_IDLE_TIMEOUT};
 use posecast::server::{Server, ServerOptions};
 use posecast::{forecast, CpuBackend, ModelWeights};
 use tokio::sync::oneshot;
@@ -24,9 +32,10 @@ pub const DEFAULT_WEIGHTS: &str = "weights/tim-h36m-10-25.safetensors";
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
-    /// Weight file (safetensors).
+    /// Weight file (safetensors), or a directory of them (every *.safetensors, sorted).
+    /// Repeat it to serve several models; the first is the default.
     #[arg(long, env = "POSECAST_WEIGHTS", default_value = DEFAULT_WEIGHTS)]
-    weights: PathBuf,
+    weights: Vec<PathBuf>,
     #[arg(long, env = "POSECAST_BACKEND", value_enum, default_value = "auto")]
     backend: BackendKind,
     /// GPU adapter to use, by a substring of its name.
@@ -40,7 +49,7 @@ pub struct ServeArgs {
     max_batch: u32,
     /// Longest a queued sequence waits for others to share its forward, in ms (no wait when
     /// no other request is on its way).
-    #[arg(long, env = "POSECAST_MAX_DELAY_MS", default_value = "2", value_parser = parse_max_delay_ms)]
+    #[arg(long, env = "POSECAST_MAX_DELAY_MS", default_value = "2", value_parser = |s: &str| MAX_DELAY.parse(s))]
     max_delay_ms: Duration,
     /// Sequences that may wait for a forward; beyond that, 503 with Retry-After.
     #[arg(long, env = "POSECAST_QUEUE", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
@@ -62,19 +71,19 @@ pub struct ServeArgs {
     /// After SIGTERM/SIGINT, how long requests in flight may take to finish before the server
     /// exits anyway (status 1). Keep it below the orchestrator's grace period (compose: 30 s).
     /// A second signal exits at once.
-    #[arg(long, env = "POSECAST_SHUTDOWN_TIMEOUT_S", default_value = "25", value_parser = parse_drain_seconds)]
+    #[arg(long, env = "POSECAST_SHUTDOWN_TIMEOUT_S", default_value = "25", value_parser = |s: &str| SHUTDOWN_TIMEOUT.parse(s))]
     shutdown_timeout_s: Duration,
     /// Longest a client may take to send a request head (from its first byte), in seconds;
     /// then the connection is closed.
-    #[arg(long, env = "POSECAST_HEADER_READ_TIMEOUT_S", default_value = "10", value_parser = parse_timeout_seconds)]
+    #[arg(long, env = "POSECAST_HEADER_READ_TIMEOUT_S", default_value = "10", value_parser = |s: &str| HEADER_READ_TIMEOUT.parse(s))]
     header_read_timeout_s: Duration,
     /// Longest a client may take to send a request body, in seconds; then 408 and the
     /// connection is closed.
-    #[arg(long, env = "POSECAST_BODY_READ_TIMEOUT_S", default_value = "30", value_parser = parse_timeout_seconds)]
+    #[arg(long, env = "POSECAST_BODY_READ_TIMEOUT_S", default_value = "30", value_parser = |s: &str| BODY_READ_TIMEOUT.parse(s))]
     body_read_timeout_s: Duration,
     /// A connection with no request being served and no byte moving for this long, in
     /// seconds, is closed (keep-alive idle, or a client that stopped reading its response).
-    #[arg(long, env = "POSECAST_IDLE_TIMEOUT_S", default_value = "60", value_parser = parse_timeout_seconds)]
+    #[arg(long, env = "POSECAST_IDLE_TIMEOUT_S", default_value = "60", value_parser = |s: &str| IDLE_TIMEOUT.parse(s))]
     idle_timeout_s: Duration,
     /// Open connections at most; one more is answered 503 at once and closed.
     #[arg(long, env = "POSECAST_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
@@ -84,7 +93,7 @@ pub struct ServeArgs {
     max_sessions: u32,
     /// A streaming session with no message from its client for this long, in seconds, is
     /// closed.
-    #[arg(long, env = "POSECAST_SESSION_IDLE_S", default_value = "60", value_parser = parse_timeout_seconds)]
+    #[arg(long, env = "POSECAST_SESSION_IDLE_S", default_value = "60", value_parser = |s: &str| SESSION_IDLE_TIMEOUT.parse(s))]
     session_idle_s: Duration,
     /// Messages a streaming session may send per second (a one-second burst); more are
     /// answered `rate_limited` and dropped.
@@ -100,31 +109,9 @@ pub struct ServeArgs {
     demo_data: Option<PathBuf>,
 }
 
-/// `s` as a number from 0 (or, unless `zero_allowed`, above 0) to `highest`.
-fn number_up_to(s: &str, highest: f64, zero_allowed: bool) -> Result<f64, String> {
-    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
-    let fits = if zero_allowed { (0.0..=highest).contains(&v) } else { v > 0.0 && v <= highest };
-    match (fits, zero_allowed) {
-        (true, _) => Ok(v),
-        (false, true) => Err(format!("must be between 0 and {highest}")),
-        (false, false) => Err(format!("must be above 0 and at most {highest}")),
-    }
-}
-
-/// `--max-delay-ms`: 0 to 10000 ms.
-fn parse_max_delay_ms(s: &str) -> Result<Duration, String> {
-    number_up_to(s, 10_000.0, true).map(|ms| Duration::from_secs_f64(ms / 1e3))
-}
-
-/// `--shutdown-timeout-s`: 0 (no drain) to a day.
-fn parse_drain_seconds(s: &str) -> Result<Duration, String> {
-    number_up_to(s, 86_400.0, true).map(Duration::from_secs_f64)
-}
-
-/// The read, idle and session timeouts: above 0, at most a day.
-fn parse_timeout_seconds(s: &str) -> Result<Duration, String> {
-    number_up_to(s, 86_400.0, false).map(Duration::from_secs_f64)
-}
+/// `--shutdown-timeout-s`: 0 (no drain) to a day. The other durations' ranges are the
+/// server options' own ([`posecast::server::options`]).
+const SHUTDOWN_TIMEOUT: DurationRange = DurationRange::seconds("--shutdown-timeout-s", true, 86_400.0);
 
 impl ServeArgs {
     /// The server's options from the flags; [`ServerOptions::validate`] checks how they fit
@@ -152,42 +139,90 @@ impl ServeArgs {
         Ok(opts)
     }
 
-    /// `--random-weights SEED`, or the weight file (which must exist).
-    fn weights(&self) -> Result<ModelWeights> {
+    /// `--random-weights SEED`, or every weight file `--weights` names, in order, each loaded.
+    fn weights(&self) -> Result<Vec<ModelWeights>> {
         if let Some(seed) = self.random_weights {
             tracing::warn!(seed, "serving RANDOM weights (--random-weights): forecasts are meaningless");
-            return Ok(ModelWeights::random(&ModelConfig::paper(10, 25), seed));
+            return Ok(vec![ModelWeights::random(&ModelConfig::paper(10, 25), seed)]);
         }
-        let path = &self.weights;
-        if !path.is_file() {
+        let files = weight_files(&self.weights)?;
+        let mut loaded: Vec<(PathBuf, ModelWeights)> = Vec::with_capacity(files.len());
+        for path in files {
+            let weights = ModelWeights::load(&path).with_context(|| format!("loading {}", path.display()))?;
+            forecast::check_model(&weights.config).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            if let Some((other, _)) = loaded.iter().find(|(_, w)| w.config.name == weights.config.name) {
+                bail!(
+                    "{} and {} are both the model `{}`: each served model needs its own name",
+                    other.display(),
+                    path.display(),
+                    weights.config.name
+                );
+            }
+            loaded.push((path, weights));
+        }
+        Ok(loaded.into_iter().map(|(_, w)| w).collect())
+    }
+}
+
+/// The weight files `--weights` names: each file as given, each directory's `*.safetensors`
+/// sorted by name; a path that is neither, or a directory without one, is an error naming it.
+fn weight_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for path in paths {
+        if path.is_dir() {
+            let entries = std::fs::read_dir(path).with_context(|| format!("--weights {}: cannot read the directory", path.display()))?;
+            let mut found = Vec::new();
+            for entry in entries {
+                let entry = entry.with_context(|| format!("--weights {}: cannot read the directory", path.display()))?;
+                let p = entry.path();
+                if p.extension().is_some_and(|e| e == "safetensors") && p.is_file() {
+                    found.push(p);
+                }
+            }
+            if found.is_empty() {
+                bail!("--weights {}: the directory holds no *.safetensors file", path.display());
+            }
+            found.sort();
+            files.extend(found);
+        } else if path.is_file() {
+            files.push(path.clone());
+        } else {
             bail!(
-                "weight file {} not found: give --weights FILE (or POSECAST_WEIGHTS); the trainer writes {}",
+                "weight file {} not found: give --weights FILE or DIR (or POSECAST_WEIGHTS); the trainer writes {}",
                 path.display(),
                 DEFAULT_WEIGHTS
             );
         }
-        ModelWeights::load(path).with_context(|| format!("loading {}", path.display()))
     }
+    Ok(files)
+}
+
+/// A server for `weights`' models, each on its own backend of `kind` (a GPU one falls back
+/// to the CPU after a device failure).
+fn open_models(weights: &[ModelWeights], kind: BackendKind, adapter: Option<&str>) -> Result<Vec<ModelBackend>> {
+    let mut backends = Vec::with_capacity(weights.len());
+    for w in weights {
+        let backend = backend::open(w, kind, adapter)?;
+        tracing::info!(model = %w.config.name, backend = backend.kind().as_str(), adapter = %backend.device_name(), "weights loaded");
+        let fallback: Option<Fallback> = (backend.kind() != RunningKind::Cpu).then(|| {
+            let w = w.clone();
+            Box::new(move || Ok(Box::new(CpuBackend::new(&w)) as Box<dyn Backend>)) as Fallback
+        });
+        backends.push(ModelBackend { backend, fallback });
+    }
+    Ok(backends)
 }
 
 pub fn run(args: ServeArgs) -> Result<()> {
     let mut opts = args.options()?;
     let weights = args.weights()?;
-    forecast::check_model(&weights.config).map_err(anyhow::Error::msg)?;
+    let default = &weights[0].config;
     if let Some(dir) = &args.demo_data {
-        let (input_n, output_n) = (weights.config.input_n, weights.config.output_n);
-        let demo = DemoSet::load(dir, input_n, output_n).with_context(|| format!("--demo-data {}", dir.display()))?;
+        let demo = DemoSet::load(dir, default.input_n, default.output_n).with_context(|| format!("--demo-data {}", dir.display()))?;
         tracing::info!(demo = %demo.summary(), dir = %dir.display(), "demo windows loaded");
         opts.demo = Some(Arc::new(demo));
     }
-    let model = backend::open(&weights, args.backend, args.adapter.as_deref())?;
-    tracing::info!(model = %weights.config.name, backend = model.kind().as_str(), adapter = %model.device_name(), "weights loaded");
-    // A GPU server falls back to the CPU after a device failure.
-    let fallback: Option<Fallback> = (model.kind() != RunningKind::Cpu).then(|| {
-        let weights = weights.clone();
-        Box::new(move || Ok(Box::new(CpuBackend::new(&weights)) as Box<dyn Backend>)) as Fallback
-    });
-    let server = Server::new(model, fallback, opts)?;
+    let server = Server::with_models(open_models(&weights, args.backend, args.adapter.as_deref())?, opts)?;
 
     let rt = runtime(Threads::PerCore)?;
     let outcome = rt.block_on(serve_until_stopped(server, args.addr, args.shutdown_timeout_s));
@@ -237,20 +272,51 @@ async fn serve_until_stopped(server: Server, addr: SocketAddr, drain_limit: Dura
 mod tests {
     use super::*;
 
+    /// The flags parse through the options' own ranges: the same words as `validate`.
     #[test]
     fn durations_of_the_flags_and_their_ranges() {
-        assert_eq!(parse_max_delay_ms("2"), Ok(Duration::from_secs_f64(2.0 / 1e3)));
-        assert_eq!(parse_max_delay_ms("0"), Ok(Duration::ZERO));
-        assert_eq!(parse_max_delay_ms("10001").unwrap_err(), "must be between 0 and 10000");
-        assert_eq!(parse_drain_seconds("0"), Ok(Duration::ZERO));
-        assert_eq!(parse_drain_seconds("25"), Ok(Duration::from_secs(25)));
-        assert_eq!(parse_drain_seconds("-1").unwrap_err(), "must be between 0 and 86400");
-        assert_eq!(parse_timeout_seconds("0.5"), Ok(Duration::from_millis(500)));
-        assert_eq!(parse_timeout_seconds("86400"), Ok(Duration::from_secs(86_400)));
-        for bad in ["0", "86400.5", "-3", "NaN", "inf"] {
-            assert_eq!(parse_timeout_seconds(bad).unwrap_err(), "must be above 0 and at most 86400", "{bad}");
+        use clap::Parser;
+        #[derive(clap::Parser)]
+        struct Serve {
+            #[command(flatten)]
+            args: ServeArgs,
         }
-        assert_eq!(parse_timeout_seconds("ten").unwrap_err(), "`ten` is not a number");
+        // `--flag=value`, so that a negative number is not taken for a flag.
+        let refusal = |flag: &str, value: &str| match Serve::try_parse_from(["serve".to_string(), format!("{flag}={value}")]) {
+            Ok(_) => panic!("{flag} {value} accepted"),
+            Err(e) => e.to_string(),
+        };
+        assert!(refusal("--max-delay-ms", "10001").contains("must be between 0 and 10000"));
+        assert!(refusal("--shutdown-timeout-s", "-1").contains("must be between 0 and 86400"));
+        for flag in ["--header-read-timeout-s", "--body-read-timeout-s", "--idle-timeout-s", "--session-idle-s"] {
+            let e = refusal(flag, "0");
+            assert!(e.contains(flag) && e.contains("must be above 0 and at most 86400"), "{e}");
+        }
+        assert!(refusal("--idle-timeout-s", "ten").contains("`ten` is not a number"));
+        assert_eq!(SHUTDOWN_TIMEOUT.parse("0"), Ok(Duration::ZERO));
+        assert_eq!(SHUTDOWN_TIMEOUT.parse("25"), Ok(Duration::from_secs(25)));
+        let parsed = Serve::try_parse_from(["serve", "--max-delay-ms", "0", "--idle-timeout-s", "0.5"]).unwrap().args;
+        assert_eq!((parsed.max_delay_ms, parsed.idle_timeout_s), (Duration::ZERO, Duration::from_millis(500)));
+    }
+
+    #[test]
+    fn weights_name_files_and_directories_of_them() {
+        let dir = std::env::temp_dir().join(format!("posecast-weight-files-{}", std::process::id()));
+        let (a, b) = (dir.join("a"), dir.join("b"));
+        std::fs::create_dir_all(&a).unwrap();
+        std::fs::create_dir_all(&b).unwrap();
+        for name in ["z.safetensors", "m.safetensors", "notes.txt"] {
+            std::fs::write(a.join(name), b"").unwrap();
+        }
+        let file = dir.join("one.safetensors");
+        std::fs::write(&file, b"").unwrap();
+        let files = weight_files(&[file.clone(), a.clone()]).unwrap();
+        assert_eq!(files, [file, a.join("m.safetensors"), a.join("z.safetensors")]);
+        let empty = weight_files(&[b.clone()]).unwrap_err().to_string();
+        assert!(empty.contains(&b.display().to_string()) && empty.contains("no *.safetensors"), "{empty}");
+        let missing = weight_files(&[dir.join("nope.safetensors")]).unwrap_err().to_string();
+        assert!(missing.contains("nope.safetensors") && missing.contains("not found"), "{missing}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// The defaults the flags show in `--help` are the server's own defaults.
