@@ -1,6 +1,7 @@
 // posecast's live page. Plain JavaScript, no library: a 3D skeleton on a 2D canvas (yaw and
 // pitch rotation, perspective projection), fed through the public API only:
-//   GET /v1/models, GET /v1/demo/windows[/{action}/{index}], POST /predict, WS /v1/stream,
+//   GET /v1/models (the served models: a <select> when there are several, ?model=NAME picks
+//   one), GET /v1/demo/windows[/{action}/{index}], POST /predict, WS /v1/stream,
 //   GET /v1/stream/sessions, WS /v1/stream/watch/{session}.
 // Two kinds of playback:
 //   - a window (the demo replay, or a file of exactly one request): its observed frames, then
@@ -21,6 +22,8 @@ const params = new URLSearchParams(location.search);
 
 const state = {
   model: { name: "", input_n: 10, output_n: 25, fps: 25, horizon_ms: 1000 },
+  // Every served model (GET /v1/models), the default first; `model` is the one chosen.
+  models: [],
   mode: "window", // "window" | "live"
   // window mode
   observed: [], truth: [], forecast: [], frameMs: 40,
@@ -300,7 +303,7 @@ const transport = () => document.querySelector("input[name=transport]:checked").
 async function forecastWindow(raw, request) {
   const layout = layoutOf(raw[0], request.layout);
   if (transport() === "predict") {
-    const body = Object.assign({}, request, { frames: raw });
+    const body = withModel(Object.assign({}, request, { frames: raw }));
     const r = await api("/predict", body);
     state.forecast = r.frames.map((f) => toPose(f, layout, request.coordinates));
     gotForecast();
@@ -309,6 +312,7 @@ async function forecastWindow(raw, request) {
   closeStream();
   const config = { layout };
   for (const k of ["model", "coordinates", "fps"]) if (request[k] !== undefined) config[k] = request[k];
+  withModel(config);
   const done = new Promise((resolve) => {
     openStream(config, (m) => {
       state.forecast = (m.forecast.frames || []).map((f) => toPose(f, layout, request.coordinates));
@@ -360,6 +364,7 @@ function startLive(raw, request) {
   if (transport() === "stream") {
     const config = { layout, fps };
     for (const k of ["model", "coordinates"]) if (request[k] !== undefined) config[k] = request[k];
+    withModel(config);
     openStream(config, (m) => {
       const base = Math.round((m.t_ms * fps) / 1000);
       state.live.latest = { base, poses: (m.forecast.frames || []).map((f) => toPose(f, layout, request.coordinates)) };
@@ -660,14 +665,39 @@ function wire() {
   scene.onwheel = (e) => { e.preventDefault(); state.zoom = Math.max(0.3, Math.min(4, state.zoom * Math.exp(-e.deltaY * 0.001))); };
 }
 
+// A request or stream config names the chosen model when the server serves several (with one,
+// requests stay as they always were) and the request names none of its own.
+function withModel(request) {
+  if (state.models.length > 1 && request.model === undefined) request.model = state.model.name;
+  return request;
+}
+
+function chooseModel(m) {
+  state.model = { name: m.name, input_n: m.input_n, output_n: m.output_n, fps: m.fps, horizon_ms: m.horizon_ms };
+  $("model").textContent = `${m.name}: ${m.input_n} frames observed, ${m.horizon_ms} ms forecast (${m.backend})`;
+}
+
 async function start() {
   wire();
   if (params.get("transport") === "stream") document.querySelector("input[name=transport][value=stream]").checked = true;
   if (params.get("key")) $("key").value = params.get("key");
   try {
-    const m = (await api("/v1/models")).models[0];
-    state.model = { name: m.name, input_n: m.input_n, output_n: m.output_n, fps: m.fps, horizon_ms: m.horizon_ms };
-    $("model").textContent = `${m.name}: ${m.input_n} frames observed, ${m.horizon_ms} ms forecast (${m.backend})`;
+    state.models = (await api("/v1/models")).models;
+    const sel = $("models");
+    for (const m of state.models) {
+      const o = document.createElement("option");
+      o.value = m.name;
+      o.textContent = `${m.name} (${m.horizon_ms} ms)`;
+      sel.appendChild(o);
+    }
+    $("models-line").hidden = state.models.length < 2;
+    const wanted = state.models.find((m) => m.name === params.get("model")) || state.models[0];
+    sel.value = wanted.name;
+    chooseModel(wanted);
+    sel.onchange = () => {
+      chooseModel(state.models.find((m) => m.name === sel.value));
+      setRange(-(state.model.input_n - 1) * 40, state.model.horizon_ms, 0);
+    };
   } catch (e) {
     status(`${e.message} (give the API key if the server needs one)`, true);
   }

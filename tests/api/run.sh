@@ -58,9 +58,11 @@ else
   } >"$config"
   skipped+=("positive_data_acceptance on demoWindow: no $demo_data/S5 for --demo-data")
 fi
-serve_posecast "$log" --max-sequences 8 "${demo_args[@]}"
+# Two models, so that the document's model names, the v2 routes of each and the metrics'
+# `model` labels are all exercised.
+serve_posecast "$log" --weights weights/tim-h36m-10-10.safetensors --max-sequences 8 "${demo_args[@]}"
 base="http://$ADDR"
-echo "tests/api: posecast serve on $base (cpu, weights/tim-h36m-10-25.safetensors${demo_args[*]:+, ${demo_args[*]}})"
+echo "tests/api: posecast serve on $base (cpu, weights/tim-h36m-10-25.safetensors and tim-h36m-10-10${demo_args[*]:+, ${demo_args[*]}})"
 
 status=0
 if [ "$have_schemathesis" = 1 ]; then
