@@ -312,7 +312,7 @@ mod tests {
         std::fs::write(&file, b"").unwrap();
         let files = weight_files(&[file.clone(), a.clone()]).unwrap();
         assert_eq!(files, [file, a.join("m.safetensors"), a.join("z.safetensors")]);
-        let empty = weight_files(&[b.clone()]).unwrap_err().to_string();
+        let empty = weight_files(std::slice::from_ref(&b)).unwrap_err().to_string();
         assert!(empty.contains(&b.display().to_string()) && empty.contains("no *.safetensors"), "{empty}");
         let missing = weight_files(&[dir.join("nope.safetensors")]).unwrap_err().to_string();
         assert!(missing.contains("nope.safetensors") && missing.contains("not found"), "{missing}");
