@@ -704,7 +704,7 @@ async fn bench_http_reports_and_refuses_non_loopback_targets() {
     let url = format!("http://{}", s.url.addr);
     let out = tokio::task::spawn_blocking(move || {
         Command::new(env!("CARGO_BIN_EXE_posecast"))
-            .args(["bench-http", "--url", &url, "--concurrency", "1,4", "--seconds", "0.5", "--warmup-seconds", "0.1", "--json"])
+            .args(["bench-http", "--url", &url, "--concurrency", "1,4", "--seconds", "2", "--warmup-seconds", "0.2", "--json"])
             .output()
             .unwrap()
     })

@@ -18,7 +18,8 @@ use super::models::Model;
 use super::openapi;
 use super::state::{run_batch, AppState};
 use crate::config::ModelConfig;
-use crate::data::skeleton::Skeleton;
+use crate::forecast;
+use crate::pose::layout::Layout;
 
 /// `POST /predict`: a forecast for every sequence of the body, by the model it picked.
 pub(super) async fn predict(State(st): State<Arc<AppState>>, body: ForecastBody) -> Result<JsonBytes, ApiError> {
@@ -75,7 +76,7 @@ fn describe(st: &AppState, model: &Model) -> Value {
         "output_n": m.output_n,
         "fps": m.fps,
         "horizon_ms": m.horizon_ms(),
-        "frame_layouts": frame_layouts(m.skeleton),
+        "frame_layouts": frame_layouts(m),
         "skeleton": m.skeleton.name,
         "dataset": m.skeleton.dataset,
         "tim": {
@@ -91,14 +92,22 @@ fn describe(st: &AppState, model: &Model) -> Value {
     })
 }
 
-/// The frame layouts a model takes: its predicted joints and the full skeleton. Human3.6M's
-/// keep their first names (`joints22`, `joints32`); each names the request `layout` value too.
-fn frame_layouts(s: &Skeleton) -> Value {
-    let (model, full) = if s.name == "h36m" { ("joints22", "joints32") } else { (s.model_layout, s.full_layout) };
-    json!([
-        { "name": model, "layout": s.model_layout, "values_per_frame": s.model_dim(), "joints": s.predicted.len() },
-        { "name": full, "layout": s.full_layout, "values_per_frame": s.full_dim(), "joints": s.joints() }
-    ])
+/// The frame layouts a model takes, as [`forecast::served_layouts`] decides them (the one
+/// place that does). Human3.6M's 22- and 32-joint layouts keep their first names (`joints22`,
+/// `joints32`); the others are named by their request `layout` value.
+fn frame_layouts(config: &ModelConfig) -> Value {
+    let layouts: Vec<Value> = forecast::served_layouts(config)
+        .into_iter()
+        .map(|l| {
+            let name = match l {
+                Layout::Joints22 => "joints22",
+                Layout::Joints32 => "joints32",
+                _ => l.name(),
+            };
+            json!({ "name": name, "layout": l.name(), "values_per_frame": l.width(), "joints": l.joints().len() })
+        })
+        .collect();
+    Value::Array(layouts)
 }
 
 /// `GET /openapi.json`: this server's OpenAPI document.

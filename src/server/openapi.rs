@@ -6,7 +6,7 @@
 use serde_json::{json, Map, Value};
 
 use crate::config::ModelConfig;
-use crate::data::skeleton::{CMU, FULL_DIM, MODEL_DIM};
+use crate::data::skeleton::{CMU, FULL_DIM, MODEL_DIM, SKELETONS};
 use crate::server::error::ERROR_CODES;
 use crate::server::ServerOptions;
 
@@ -40,6 +40,7 @@ pub fn document(models: &[&ModelConfig], opts: &ServerOptions) -> Value {
     let horizon_ms = models.iter().map(|m| m.horizon_ms()).max().unwrap_or(model.horizon_ms());
     let names: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
     let listed = names.iter().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ");
+    let skeleton_names: Vec<&str> = SKELETONS.iter().map(|s| s.name).collect();
     // The 32-bit range, so that a schema-driven client knows 1e39 is refused (`non_finite_value`).
     let number = json!({
         "type": ["number", "null"], "minimum": -(f32::MAX as f64), "maximum": f32::MAX as f64,
@@ -360,7 +361,7 @@ pub fn document(models: &[&ModelConfig], opts: &ServerOptions) -> Value {
                     "fps": { "type": "integer" },
                     "horizon_ms": { "type": "integer" },
                     "frame_layouts": { "type": "array", "items": { "$ref": "#/components/schemas/FrameLayout" } },
-                    "skeleton": { "type": "string", "enum": ["h36m", "cmu"], "description": "The skeleton the model forecasts." },
+                    "skeleton": { "type": "string", "enum": skeleton_names, "description": "The skeleton the model forecasts." },
                     "dataset": { "type": "string" },
                     "tim": {
                         "type": "object",
