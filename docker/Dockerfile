@@ -58,10 +58,10 @@ FROM ${BUILDER_IMAGE} AS builder
 WORKDIR /src
 # Everything but what .dockerignore leaves out (target/, runs/, .git).
 COPY . .
-# The `train` feature (candle) is not part of the server.
+# The binary without the `train` feature (candle): the `cli` feature is every command but train.
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \
-    cargo build --release --locked --no-default-features --bin posecast \
+    cargo build --release --locked --no-default-features --features cli --bin posecast \
  && cp target/release/posecast /usr/local/bin/posecast
 
 # ---- runtime (default) -------------------------------------------------------------------

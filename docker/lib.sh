@@ -101,8 +101,8 @@ ensure_base_image() {
 
 # The server binary built on the host (no `train` feature), in this checkout's target dir.
 build_binary() {
-  say "building the release binary on the host: cargo build --release --no-default-features --bin posecast"
-  (cd "$REPO" && nice cargo build --release --no-default-features --bin posecast >&2)
+  say "building the release binary on the host: cargo build --release --no-default-features --features cli --bin posecast"
+  (cd "$REPO" && nice cargo build --release --no-default-features --features cli --bin posecast >&2)
   BINARY="${CARGO_TARGET_DIR:-$REPO/target}/release/posecast"
   [ -x "$BINARY" ]
 }

@@ -17,7 +17,8 @@ pub enum BackendError {
 }
 
 /// Which backend a command should use.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum BackendKind {
     /// A hardware GPU when there is one, else the CPU.
@@ -86,24 +87,38 @@ fn check_input(config: &ModelConfig, input: &[f32], batch: usize) -> Result<(), 
 /// Open the backend a command asked for. `adapter` picks a GPU adapter by a substring of its
 /// name (case-insensitive). `Gpu` takes the best hardware adapter, else a software one
 /// (llvmpipe); `Auto` takes a hardware GPU when there is one and the CPU otherwise.
+#[cfg(feature = "cpu")]
 pub fn open(weights: &crate::weights::ModelWeights, kind: BackendKind, adapter: Option<&str>) -> Result<Box<dyn Backend>, BackendError> {
-    use crate::gpu::{GpuBackend, GpuOptions};
-    let options = |allow_software| GpuOptions { adapter: adapter.map(str::to_string), allow_software, ..GpuOptions::default() };
+    let cpu = || -> Box<dyn Backend> { Box::new(crate::cpu::CpuBackend::new(weights)) };
     match kind {
-        BackendKind::Cpu => Ok(Box::new(crate::cpu::CpuBackend::new(weights))),
-        BackendKind::Gpu => Ok(Box::new(GpuBackend::new(weights, &options(true))?)),
-        BackendKind::Auto => match GpuBackend::new(weights, &options(false)) {
-            Ok(gpu) => Ok(Box::new(gpu)),
+        BackendKind::Cpu => Ok(cpu()),
+        BackendKind::Gpu => open_gpu(weights, adapter, true),
+        BackendKind::Auto => match open_gpu(weights, adapter, false) {
+            Ok(gpu) => Ok(gpu),
             Err(BackendError::NoAdapter(why)) => {
                 tracing::info!("auto: no hardware GPU adapter{why}; using the CPU backend");
-                Ok(Box::new(crate::cpu::CpuBackend::new(weights)))
+                Ok(cpu())
             }
             Err(e) => {
                 tracing::warn!("auto: the GPU backend did not start ({e}); using the CPU backend");
-                Ok(Box::new(crate::cpu::CpuBackend::new(weights)))
+                Ok(cpu())
             }
         },
     }
+}
+
+/// The GPU backend on the adapter `open` picks (a software one only with `allow_software`).
+#[cfg(all(feature = "cpu", feature = "gpu"))]
+fn open_gpu(weights: &crate::weights::ModelWeights, adapter: Option<&str>, allow_software: bool) -> Result<Box<dyn Backend>, BackendError> {
+    use crate::gpu::{GpuBackend, GpuOptions};
+    let options = GpuOptions { adapter: adapter.map(str::to_string), allow_software, ..GpuOptions::default() };
+    Ok(Box::new(GpuBackend::new(weights, &options)?))
+}
+
+/// A build without the `gpu` feature has no adapter to offer (`auto` then takes the CPU).
+#[cfg(all(feature = "cpu", not(feature = "gpu")))]
+fn open_gpu(_: &crate::weights::ModelWeights, _: Option<&str>, _: bool) -> Result<Box<dyn Backend>, BackendError> {
+    Err(BackendError::NoAdapter(" in this build: it was built without the `gpu` feature".into()))
 }
 
 #[cfg(test)]

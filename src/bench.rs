@@ -1,40 +1,13 @@
-//! `posecast bench`: forecasts per second and latency percentiles of a backend, per batch size.
+//! `posecast bench`: forecasts per second and latency percentiles of a backend, per batch size
+//! ([`bench_batch`]), or one request timed phase by phase ([`bench_request`]); the command's
+//! flags and output are the binary's (`src/cli/bench.rs`).
 
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::backend::{Backend, BackendKind, RunningKind};
-use crate::config::ModelConfig;
-use crate::weights::ModelWeights;
-
-#[derive(clap::Args, Debug, Clone)]
-pub struct BenchArgs {
-    /// Weight file. Without it: seeded random weights of the paper's 10 -> 25 frame model.
-    #[arg(long)]
-    pub weights: Option<PathBuf>,
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub backend: BackendKind,
-    /// GPU adapter to use, by a substring of its name.
-    #[arg(long)]
-    pub adapter: Option<String>,
-    /// Batch sizes, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "1,16,64,256")]
-    pub batch: Vec<usize>,
-    /// Measured seconds per batch size (after a warm-up).
-    #[arg(long, default_value_t = 3.0)]
-    pub seconds: f64,
-    /// Print `{"backend", "adapter", "results": [...]}` as JSON instead of a table.
-    #[arg(long)]
-    pub json: bool,
-    /// Time one request end to end instead (a `POST /predict` body): JSON parsing, the
-    /// request's geometry (resampling, canonicalisation, retargeting), the forward, the
-    /// response's geometry (bones, root, clock) and serialising, each phase's median.
-    #[arg(long, value_name = "FILE")]
-    pub request: Option<PathBuf>,
-}
+use crate::backend::{Backend, RunningKind};
 
 /// Medians (ms) of each phase of a request, over `calls` runs.
 #[derive(Debug, Clone, Serialize)]
@@ -173,63 +146,11 @@ pub fn bench_batch(model: &dyn Backend, batch: usize, seconds: f64) -> Result<Ba
     })
 }
 
-pub fn run(args: &BenchArgs) -> Result<()> {
-    if args.batch.is_empty() || args.batch.contains(&0) {
-        bail!("--batch needs positive sizes, e.g. 1,16,64,256");
-    }
-    if !(args.seconds > 0.0 && args.seconds.is_finite()) {
-        bail!("--seconds must be positive");
-    }
-    let (weights, source) = match &args.weights {
-        Some(p) => (ModelWeights::load(p).with_context(|| format!("loading {}", p.display()))?, p.display().to_string()),
-        None => (ModelWeights::random(&ModelConfig::paper(10, 25), 1), "random weights (seed 1), no --weights given".to_string()),
-    };
-    let model = crate::backend::open(&weights, args.backend, args.adapter.as_deref())?;
-    if args.weights.is_none() {
-        tracing::warn!("benchmarking seeded random weights of the paper's model (no --weights given)");
-    }
-    if let Some(path) = &args.request {
-        let body = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let r = bench_request(model.as_ref(), &body, args.seconds)?;
-        if args.json {
-            println!("{}", serde_json::to_string(&r)?);
-        } else {
-            println!("backend {}, device {}, model {}", model.kind(), model.device_name(), model.config().name);
-            println!("request {} ({} sequences), {} calls, medians:", path.display(), r.sequences, r.calls);
-            println!("  parse JSON   {:>9.4} ms", r.parse_json_ms);
-            println!("  prepare      {:>9.4} ms  (fill, axes, resample, canonicalise, retarget)", r.prepare_ms);
-            println!("  forward      {:>9.4} ms", r.forward_ms);
-            println!("  response     {:>9.4} ms  (bones back, root forecast, output clock, axes)", r.response_ms);
-            println!("  serialise    {:>9.4} ms", r.serialise_ms);
-            println!("  total        {:>9.4} ms", r.total_ms);
-            println!("  prepare + response = {:.1}% of the forward", 100.0 * r.geometry_share_of_forward);
-        }
-        return Ok(());
-    }
-    let mut results = Vec::with_capacity(args.batch.len());
-    for &b in &args.batch {
-        let r = bench_batch(model.as_ref(), b, args.seconds)?;
-        tracing::debug!(batch = b, calls = r.calls, "measured");
-        results.push(r);
-    }
-    let report = BenchReport { backend: model.kind(), adapter: model.device_name(), results };
-    if args.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        let c = model.config();
-        println!("backend {}, device {}", report.backend, report.adapter);
-        println!("model {} ({:.3} GFLOP per forecast), {source}, {} s per batch size", c.name, c.flops_per_forecast() / 1e9, args.seconds);
-        println!("{:>7} {:>13} {:>10} {:>10} {:>7}", "batch", "forecasts/s", "p50 ms", "p99 ms", "calls");
-        for r in &report.results {
-            println!("{:>7} {:>13.1} {:>10.2} {:>10.2} {:>7}", r.batch, r.forecasts_per_s, r.latency_ms.p50, r.latency_ms.p99, r.calls);
-        }
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::ModelConfig;
+    use crate::weights::ModelWeights;
 
     #[test]
     fn nearest_rank_percentiles() {

@@ -199,6 +199,8 @@ macro_rules! dispatch_simd {
         }
     };
 }
+/// For the native trainer's fused passes (`train::native`).
+#[cfg(feature = "train")]
 pub(crate) use dispatch_simd;
 
 #[inline(always)]

@@ -12,20 +12,33 @@
 //! - [`server`]: `posecast serve`, the HTTP server with dynamic batching; [`client`]: the
 //!   tools that talk to a running one (`healthcheck`, `bench-http`, `bench-stream`).
 //! - [`test_skips`]: how a test that cannot run here records its skip.
+//!
+//! Features (Cargo.toml) add the parts with heavy dependencies to the core (request parsing,
+//! weights, data, pose geometry, evaluation: what the fuzz targets build): `cpu` ([`cpu`],
+//! [`linalg`], [`backend::open`]), `gpu` ([`gpu`]), `server` ([`server`], [`client`]),
+//! `render` ([`render::draw`]), `plot` ([`eval::plot`]), `train`, and `cli`: the binary, which
+//! needs every part but `train` and has clap derive the option enums' flag values. Default is
+//! `cli` and `train`. Where core code meets a part, a `cfg` at that one place decides:
+//! [`backend::open`] without `gpu` answers a GPU request with [`BackendError::NoAdapter`].
 
 pub mod backend;
 pub mod baseline;
 pub mod bench;
+#[cfg(feature = "server")]
 pub mod client;
 pub mod config;
+#[cfg(feature = "cpu")]
 pub mod cpu;
 pub mod data;
 pub mod eval;
 pub mod forecast;
+#[cfg(feature = "gpu")]
 pub mod gpu;
+#[cfg(feature = "cpu")]
 pub mod linalg;
 pub mod pose;
 pub mod render;
+#[cfg(feature = "server")]
 pub mod server;
 pub mod test_skips;
 #[cfg(feature = "train")]
@@ -34,6 +47,8 @@ pub mod weights;
 
 pub use backend::{Backend, BackendError, BackendKind, RunningKind};
 pub use config::ModelConfig;
+#[cfg(feature = "cpu")]
 pub use cpu::CpuBackend;
+#[cfg(feature = "gpu")]
 pub use gpu::{GpuBackend, GpuOptions};
 pub use weights::ModelWeights;

@@ -157,7 +157,7 @@ fn dockerfile_runs_the_server_with_flags_and_variables_it_accepts() {
     let test_sh = read("docker/lib.sh");
     assert!(test_sh.contains("--target runtime-prebuilt") && test_sh.contains("RUNTIME_IMAGE="), "docker/lib.sh builds another target");
     let runs = all("RUN").join("\n");
-    assert!(runs.contains("cargo build --release") && runs.contains("--no-default-features") && runs.contains("--locked"));
+    assert!(runs.contains("cargo build --release") && runs.contains("--no-default-features --features cli") && runs.contains("--locked"));
     assert!(runs.contains("libvulkan1") && runs.contains("mesa-vulkan-drivers"));
 
     // Every POSECAST_ variable is one `serve` reads.

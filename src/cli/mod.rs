@@ -1,17 +1,18 @@
 //! The `posecast` command line: one subcommand per job.
 //!
 //! [`Cli`] and [`Command`] name the subcommands; each has a module here holding its clap
-//! arguments (their defaults, help and checks) and its `run`. The commands whose arguments
-//! belong with their library code (`bench`, `plot-log`, `render`) are run from there. What
-//! several commands share has one place: [`model`] (loading weights onto a backend, the
-//! test-leak warning), [`dataset`], [`output`], [`runtime`] (the async runtime, the shutdown
-//! signal), [`logging`], and [`load`] (the flags and the runner of the two load generators);
-//! `duration` parses `--time-budget`.
+//! arguments (their defaults, help and checks) and its `run`, which calls the library with
+//! plain values, so that the library's core builds without clap (its option enums derive
+//! `clap::ValueEnum` only with the `cli` feature). What several commands share has one place:
+//! [`model`] (loading weights onto a backend, the test-leak warning), [`dataset`], [`output`],
+//! [`runtime`] (the async runtime, the shutdown signal), [`logging`], and [`load`] (the flags
+//! and the runner of the two load generators); `duration` parses `--time-budget`.
 //!
 //! This lives in the binary, not the library: the integration tests run the binary
 //! (`tests/cli.rs`, `tests/server.rs`, ...) and build none of these types, and the unit tests
 //! here check the value parsers and the defaults.
 
+mod bench;
 mod bench_http;
 mod bench_stream;
 mod compare_logs;
@@ -26,7 +27,9 @@ mod load;
 pub mod logging;
 mod model;
 mod output;
+mod plot_log;
 mod predict;
+mod render;
 mod runtime;
 mod serve;
 #[cfg(feature = "train")]
@@ -54,17 +57,17 @@ enum Command {
     #[command(subcommand)]
     Data(data::DataCommand),
     /// Draw per-epoch training logs as a PNG: validation and test error against a reference log.
-    PlotLog(posecast::eval::plot::PlotLogArgs),
+    PlotLog(plot_log::PlotLogArgs),
     /// Draw a forecast on a Human3.6M S5 test window over the truth: a strip of poses at
     /// 0 ... 1000 ms from the front and the side (PNG), and optionally the window as a GIF.
-    Render(posecast::render::RenderArgs),
+    Render(render::RenderArgs),
     /// Score the 22-joint model on real pose-estimator output (H36M-17 JSON fixtures, camera
     /// axes, y down): a sliding window, 200 and 400 ms ahead, against zero- and constant velocity.
     EvalEstimators(eval_estimators::EvalEstimatorsArgs),
     /// Forecast from a JSON request (`{"frames": [...]}` or `{"sequences": [...]}`).
     Predict(predict::PredictArgs),
     /// Forecasts per second and latency percentiles of a backend, per batch size.
-    Bench(posecast::bench::BenchArgs),
+    Bench(bench::BenchArgs),
     /// Train TIM-GCN on Human3.6M with the paper's recipe (native engine or candle, CPU).
     #[cfg(feature = "train")]
     Train(train::TrainArgs),
@@ -93,11 +96,11 @@ impl Cli {
             Command::Eval(args) => eval::run(args),
             Command::CompareLogs(args) => compare_logs::run(args),
             Command::Data(command) => data::run(command),
-            Command::PlotLog(args) => Ok(posecast::eval::plot::run(&args)?),
-            Command::Render(args) => Ok(posecast::render::run(&args)?),
+            Command::PlotLog(args) => plot_log::run(args),
+            Command::Render(args) => render::run(args),
             Command::EvalEstimators(args) => eval_estimators::run(args),
             Command::Predict(args) => predict::run(args),
-            Command::Bench(args) => posecast::bench::run(&args),
+            Command::Bench(args) => bench::run(args),
             #[cfg(feature = "train")]
             Command::Train(args) => train::run(args),
             Command::Serve(args) => serve::run(args),

@@ -7,7 +7,8 @@ use rand_mt::Mt;
 
 use super::h36m::{load_sequence, DataError, Dataset, TEST_SUBJECT};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Protocol {
     /// 8 windows per action (4 per subaction), as in the literature.

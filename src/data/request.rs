@@ -14,7 +14,8 @@ use super::protocol::{test_set, Protocol, TestSet};
 use super::skeleton::FULL_DIM;
 
 /// Frames of one test window: the observed ones (the request) or the ones after them.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum Part {
     /// The last `input_n` observed frames: a `POST /predict` body.
     Observed,

@@ -7,6 +7,7 @@
 
 pub mod compare;
 pub mod estimators;
+#[cfg(feature = "plot")]
 pub mod plot;
 pub mod world;
 

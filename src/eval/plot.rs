@@ -4,7 +4,8 @@
 //! One panel for the validation error (`v_3d`), then one per horizon for the standard-protocol
 //! test error averaged over the actions every log scores (the same set for every curve, see
 //! [`shared_actions`]), each log a line of its own colour. Drawn with plotters' bitmap backend and
-//! a font compiled into the binary, so it needs no system font or image library.
+//! a font compiled into the binary, so it needs no system font or image library. The
+//! command's flags are the binary's (`src/cli/plot_log.rs`); this takes the logs and options.
 
 use std::path::{Path, PathBuf};
 
@@ -29,26 +30,6 @@ const PALETTE: [RGBColor; 6] = [
 
 /// The horizons drawn when none are asked for, where the logs have them.
 const DEFAULT_HORIZONS_MS: [u32; 3] = [80, 400, 1000];
-
-#[derive(clap::Args, Debug)]
-pub struct PlotLogArgs {
-    /// Logs to draw, each `LABEL=PATH` or a path (labelled by its file name), e.g.
-    /// `posecast=weights/logs/tim-h36m-10-25.log.csv official=../shared/reference-logs/tim_official_in10_out25.csv`.
-    #[arg(required = true, value_name = "[LABEL=]CSV")]
-    pub logs: Vec<String>,
-    /// The PNG to write.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Test horizons to draw, one panel each (default: 80, 400 and 1000 where the logs have them).
-    #[arg(long, value_delimiter = ',')]
-    pub horizons: Option<Vec<u32>>,
-    /// Average over these actions only (comma-separated; default: every action all logs score).
-    #[arg(long)]
-    pub actions: Option<String>,
-    /// A title over the panels.
-    #[arg(long)]
-    pub title: Option<String>,
-}
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
@@ -198,15 +179,6 @@ pub fn draw(curves: &[Curve], path: &Path, horizons: Option<&[u32]>, only: Optio
             .map_err(|e| fail(e.to_string()))?;
     }
     root.present().map_err(|e| fail(e.to_string()))?;
-    Ok(())
-}
-
-/// `posecast plot-log`.
-pub fn run(args: &PlotLogArgs) -> Result<(), PlotError> {
-    let curves = args.logs.iter().map(|s| Curve::load(s)).collect::<Result<Vec<_>, _>>()?;
-    let only = args.actions.as_deref().map(crate::data::h36m::parse_actions).transpose()?;
-    draw(&curves, &args.out, args.horizons.as_deref(), only.as_deref(), args.title.as_deref())?;
-    eprintln!("wrote {}", args.out.display());
     Ok(())
 }
 

@@ -3,46 +3,25 @@
 //! - [`Clip`]: one window as 32-joint poses (the observed frames and the truth that followed
 //!   them) and the model's forecast of it, built by [`forecast_clip`] from the same standard
 //!   test windows `posecast eval` scores ([`test_windows`]).
-//! - [`draw`]: the strip (a row of poses at the paper's horizons, from the front and from the
-//!   side) as a PNG and the whole window as an animated GIF, drawn with plotters into a
-//!   buffer and encoded with `image`: no system font or image library.
+//! - [`draw`] (feature `render`): the strip (a row of poses at the paper's horizons, from the
+//!   front and from the side) as a PNG and the whole window as an animated GIF, drawn with
+//!   plotters into a buffer and encoded with `image`: no system font or image library.
 //!
-//! The server's demo replay ([`crate::server::demo`]) serves the same windows.
+//! The command's flags are the binary's (`src/cli/render.rs`). The server's demo replay
+//! (`server::demo`) serves the same windows.
 
+#[cfg(feature = "render")]
 pub mod draw;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use crate::backend::Backend;
-use crate::data::h36m::{parse_actions, DataError, Dataset, TEST_SUBJECT};
+use crate::data::h36m::{parse_actions, DataError, Dataset};
 use crate::data::protocol::{test_set, Protocol, TestSet};
 use crate::data::skeleton::{DUPLICATED_FROM, DUPLICATE_JOINTS, FULL_DIM, PREDICTED_JOINTS};
-use crate::weights::ModelWeights;
 
 /// The strip's columns: ms after the last observed frame (0 is that frame).
 pub const STRIP_MS: [u32; 7] = [0, 80, 160, 320, 400, 560, 1000];
-
-#[derive(clap::Args, Debug)]
-pub struct RenderArgs {
-    /// Human3.6M directory (the test windows are S5's).
-    #[arg(long)]
-    pub data: PathBuf,
-    /// One action, e.g. walking, discussion, directions.
-    #[arg(long)]
-    pub action: String,
-    /// Which of the action's 8 standard test windows (0-3 from subaction 1, 4-7 from 2).
-    #[arg(long, default_value_t = 0)]
-    pub window: usize,
-    /// Weight file (safetensors).
-    #[arg(long)]
-    pub weights: PathBuf,
-    /// The strip to write (PNG).
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Also write the whole window, observed frames then forecast, as an animated GIF.
-    #[arg(long)]
-    pub gif: Option<PathBuf>,
-}
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -174,8 +153,11 @@ pub fn forecast_window(model: &dyn Backend, observed: &[[f32; FULL_DIM]]) -> Res
         .collect())
 }
 
-/// Load the weights, pick the window, forecast it.
+/// Load the weights, pick the window, forecast it (on the CPU backend).
+#[cfg(feature = "cpu")]
 pub fn forecast_clip(weights: &Path, data: &Path, action: &str, index: usize) -> Result<Clip, RenderError> {
+    use crate::data::h36m::TEST_SUBJECT;
+    use crate::weights::ModelWeights;
     let w = ModelWeights::load(weights).map_err(|e| RenderError::Weights { path: weights.display().to_string(), why: e.to_string() })?;
     crate::forecast::check_model(&w.config).map_err(|why| RenderError::Weights { path: weights.display().to_string(), why })?;
     let model = crate::cpu::CpuBackend::new(&w);
@@ -198,16 +180,4 @@ pub fn forecast_clip(weights: &Path, data: &Path, action: &str, index: usize) ->
         truth: window.poses,
         forecast,
     })
-}
-
-/// `posecast render`.
-pub fn run(args: &RenderArgs) -> Result<(), RenderError> {
-    let clip = forecast_clip(&args.weights, &args.data, &args.action, args.window)?;
-    draw::write_strip(&clip, &args.out)?;
-    eprintln!("wrote {}", args.out.display());
-    if let Some(gif) = &args.gif {
-        draw::write_gif(&clip, gif)?;
-        eprintln!("wrote {}", gif.display());
-    }
-    Ok(())
 }

@@ -25,8 +25,8 @@ if ! "$VENV/bin/python" -c 'import tritonclient.http, numpy' >/dev/null 2>&1; th
   fi
 fi
 
-say "building the server: cargo build --release --no-default-features --bin posecast"
-nice cargo build --release --no-default-features --bin posecast >&2
+say "building the server: cargo build --release --no-default-features --features cli --bin posecast"
+nice cargo build --release --no-default-features --features cli --bin posecast >&2
 BINARY="${CARGO_TARGET_DIR:-target}/release/posecast"
 "$BINARY" serve --addr "127.0.0.1:$PORT" --backend cpu --weights weights/tim-h36m-10-25.safetensors >/tmp/posecast-triton-$$.log 2>&1 &
 SERVER=$!
