@@ -1,6 +1,7 @@
 //! `posecast bench`: forecasts per second and latency percentiles of a backend, per batch size
 //! ([`bench_batch`]), or one request timed phase by phase ([`bench_request`]); the command's
-//! flags and output are the binary's (`src/cli/bench.rs`).
+//! flags and output are the binary's (`src/cli/bench.rs`). [`percentile`] is the one
+//! nearest-rank percentile of every measuring command (`bench`, `bench-http`, `bench-stream`).
 
 use std::time::{Duration, Instant};
 
@@ -97,13 +98,18 @@ pub struct BenchReport {
     pub results: Vec<BatchResult>,
 }
 
-/// Nearest-rank percentile of sorted samples.
-pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// The `q` quantile (0 to 1) of ascending samples, nearest rank: the smallest sample with at
+/// least a fraction `q` of them at or below it (`q` = 0 gives the first, 1 the last).
+///
+/// No samples give 0: a load level in which no request succeeded reports zero latencies beside
+/// its error count, and the JSON reports stay numbers (serde_json writes NaN as `null`).
+/// `posecast bench` always has samples.
+pub fn percentile<T: Copy + Into<f64>>(sorted: &[T], q: f64) -> f64 {
     if sorted.is_empty() {
-        return f64::NAN;
+        return 0.0;
     }
     let rank = (q * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
+    sorted[rank.clamp(1, sorted.len()) - 1].into()
 }
 
 /// Deterministic inputs in mm-like magnitudes.
@@ -157,8 +163,12 @@ mod tests {
         let v: Vec<f64> = (1..=100).map(f64::from).collect();
         assert_eq!(percentile(&v, 0.5), 50.0);
         assert_eq!(percentile(&v, 0.99), 99.0);
+        assert_eq!(percentile(&v, 1.0), 100.0);
+        assert_eq!(percentile(&v, 0.0), 1.0);
         assert_eq!(percentile(&[3.0], 0.99), 3.0);
-        assert!(percentile(&[], 0.5).is_nan());
+        assert_eq!(percentile::<f64>(&[], 0.5), 0.0);
+        let micros: Vec<u32> = (1..=100).map(|x| x * 1000).collect();
+        assert_eq!(percentile(&micros, 0.9), 90_000.0);
     }
 
     #[test]

@@ -16,7 +16,7 @@ use axum::http::StatusCode;
 use serde::Serialize;
 
 use super::http::{Connection, HttpUrl};
-use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, metrics_text, percentile, ready_model};
+use super::load::{bearer, check_level_seconds, check_loopback, latency_ms, metric_sum, metrics_text, ready_model};
 
 pub struct BenchOptions {
     /// The server's base URL; requests go to `/predict`, `/readyz`, `/v1/models`, `/metrics`.
@@ -293,10 +293,10 @@ pub async fn run(opts: BenchOptions) -> Result<BenchReport> {
             requests_per_s: rps,
             forecasts_per_s: rps * opts.sequences as f64,
             mean_ms,
-            p50_ms: percentile(&lat, 0.50),
-            p90_ms: percentile(&lat, 0.90),
-            p99_ms: percentile(&lat, 0.99),
-            max_ms: percentile(&lat, 1.0),
+            p50_ms: latency_ms(&lat, 0.50),
+            p90_ms: latency_ms(&lat, 0.90),
+            p99_ms: latency_ms(&lat, 0.99),
+            max_ms: latency_ms(&lat, 1.0),
             server,
         });
         if sent.load(Ordering::Relaxed) >= opts.max_requests {

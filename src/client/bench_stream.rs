@@ -20,7 +20,7 @@ use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::Message;
 
 use super::http::{Connection, HttpUrl};
-use super::load::{bearer, check_level_seconds, check_loopback, metric_sum, metrics_text, percentile, ready_model};
+use super::load::{bearer, check_level_seconds, check_loopback, latency_ms, metric_sum, metrics_text, ready_model};
 
 pub struct StreamBenchOptions {
     /// `ws://127.0.0.1:PORT/v1/stream`.
@@ -341,10 +341,10 @@ pub async fn run(opts: StreamBenchOptions) -> Result<StreamBenchReport> {
             seconds: opts.seconds,
             forecasts_per_s: forecasts as f64 / opts.seconds,
             delivered: if due > 0 { (forecasts as f64 / due as f64).min(1.0) } else { 0.0 },
-            p50_ms: percentile(&lat, 0.50),
-            p90_ms: percentile(&lat, 0.90),
-            p99_ms: percentile(&lat, 0.99),
-            max_ms: percentile(&lat, 1.0),
+            p50_ms: latency_ms(&lat, 0.50),
+            p90_ms: latency_ms(&lat, 0.90),
+            p99_ms: latency_ms(&lat, 0.99),
+            max_ms: latency_ms(&lat, 1.0),
             mean_batch,
             dropped,
         });

@@ -9,6 +9,7 @@ use anyhow::{bail, Context, Result};
 use axum::http::StatusCode;
 
 use super::http::{Connection, HttpUrl};
+use crate::bench::percentile;
 
 /// Load is only ever sent to this machine: `tool` names the command in the error.
 pub fn check_loopback(tool: &str, ip: IpAddr) -> Result<()> {
@@ -79,13 +80,10 @@ pub fn metric_sum(text: &str, name: &str) -> f64 {
         .sum()
 }
 
-/// The `p` quantile (nearest rank) of latencies in microseconds, in ms; 0 when there are none.
-pub fn percentile(sorted: &[u32], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let i = ((sorted.len() as f64 * p).ceil() as usize).clamp(1, sorted.len()) - 1;
-    sorted[i] as f64 / 1e3
+/// The `q` quantile of latencies in microseconds, in ms: [`percentile`] (nearest rank, 0 when
+/// there are none) in the unit the reports print.
+pub fn latency_ms(sorted_us: &[u32], q: f64) -> f64 {
+    percentile(sorted_us, q) / 1e3
 }
 
 #[cfg(test)]
@@ -101,12 +99,13 @@ mod tests {
     }
 
     #[test]
-    fn percentiles() {
+    fn latencies_in_ms() {
         let v: Vec<u32> = (1..=100).map(|x| x * 1000).collect();
-        assert_eq!(percentile(&v, 0.5), 50.0);
-        assert_eq!(percentile(&v, 0.99), 99.0);
-        assert_eq!(percentile(&v, 1.0), 100.0);
-        assert_eq!(percentile(&[], 0.5), 0.0);
+        assert_eq!(latency_ms(&v, 0.5), 50.0);
+        assert_eq!(latency_ms(&v, 0.99), 99.0);
+        assert_eq!(latency_ms(&v, 1.0), 100.0);
+        assert_eq!(latency_ms(&[1500], 0.5), 1.5);
+        assert_eq!(latency_ms(&[], 0.5), 0.0);
     }
 
     #[test]
