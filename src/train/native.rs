@@ -9,7 +9,7 @@ use rayon::prelude::*;
 
 use crate::config::ModelConfig;
 use crate::linalg::{matmul, View};
-use crate::weights::{BatchNorm, ConvBank, GcBlock, GraphConv, ModelWeights};
+use crate::weights::{ModelWeights, TensorKind};
 
 use super::params::{params_from_weights, ParamIndex, Params};
 
@@ -214,33 +214,21 @@ impl NativeModel {
         }
     }
 
+    /// The model as weights: the parameter tree ([`crate::weights::tree`]) with each tensor
+    /// taken from where the engine keeps it, in the tree's canonical order: a parameter from
+    /// `params` (which is in that order), a running statistic from `running` (mean then
+    /// variance per BatchNorm, in the tree's BatchNorm order: `bn1`, then each block's two).
     pub fn export(&self) -> ModelWeights {
-        let c = &self.config;
-        let i = &self.idx;
-        let p = &self.params;
-        let bn = |(w, b): (usize, usize), r: &(Vec<f32>, Vec<f32>)| BatchNorm {
-            weight: p[w].clone(),
-            bias: p[b].clone(),
-            running_mean: r.0.clone(),
-            running_var: r.1.clone(),
-        };
-        let gc = |l: usize| GraphConv { weight: p[i.gc_w(l)].clone(), att: p[i.gc_att(l)].clone(), bias: p[i.gc_bias(l)].clone() };
-        ModelWeights {
-            config: c.clone(),
-            tim: (0..c.banks.len()).map(|b| ConvBank { weight: p[i.conv_w(b)].clone(), bias: p[i.conv_b(b)].clone() }).collect(),
-            bn1: bn((i.bn1_w(), i.bn1_b()), &self.running[0]),
-            blocks: (0..c.blocks)
-                .map(|b| GcBlock {
-                    gc1: gc(2 * b),
-                    bn1: bn((i.bn_w(2 * b), i.bn_b(2 * b)), &self.running[1 + 2 * b]),
-                    gc2: gc(2 * b + 1),
-                    bn2: bn((i.bn_w(2 * b + 1), i.bn_b(2 * b + 1)), &self.running[2 + 2 * b]),
-                })
-                .collect(),
-            final_weight: p[i.final_w()].clone(),
-            final_bias: p[i.final_b()].clone(),
-            metadata: Default::default(),
-        }
+        let mut params = self.params.iter();
+        let mut statistics = self.running.iter().flat_map(|(mean, var)| [mean, var]);
+        ModelWeights::from_specs(&self.config, |spec| {
+            let values = match spec.kind {
+                TensorKind::Parameter => params.next(),
+                TensorKind::RunningStatistic => statistics.next(),
+            };
+            // `new` builds both from the same tree, and nothing changes their lengths.
+            values.cloned().unwrap_or_else(|| unreachable!("the engine holds no tensor for {}", spec.name))
+        })
     }
 
     fn update_running(&mut self, which: usize, mean: &[f32], var: &[f32], batch: usize) {
@@ -597,5 +585,22 @@ impl NativeAdam {
             }
         });
         norm
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every tensor comes back from where the engine keeps it: random weights draw each tensor
+    /// on its own, so a parameter or running statistic exported at another tensor's place (a
+    /// block's `bn1` for its `bn2`, say) fails this.
+    #[test]
+    fn export_gives_back_the_weights_it_was_built_from() {
+        let mut c = ModelConfig::paper(10, 25);
+        c.blocks = 3;
+        let w = ModelWeights::random(&c, 11);
+        let exported = NativeModel::new(&w).export();
+        assert_eq!(exported, w);
     }
 }
