@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Fuzz every target for a bounded time; fail on any crash, panic or timeout.
-#   fuzz/run.sh [SECONDS]     (default 60 per target)
+#   fuzz/run.sh [SECONDS]     (default 60 per target; .ci/run gives 45)
 # Targets (fuzz_targets/): parse_request (request bodies), load_weights (safetensors
 # files), parse_expmap (Human3.6M data files). Each starts from its committed seeds
 # (fuzz/seeds/TARGET) plus what earlier runs here found (fuzz/corpus/TARGET, not committed).
