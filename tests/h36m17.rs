@@ -303,3 +303,47 @@ async fn a_pose_estimator_window_is_forecast_over_http() {
     assert!(e["error"]["message"].as_str().unwrap().contains("tim-h36m-10-25"), "{e}");
     server.stop().await;
 }
+
+/// One server with the 22-joint model (the default, first) and an H36M-17 model: each frame
+/// layout reaches the model that serves it without the request naming one, `/v1/models` lists
+/// each with the layouts `forecast::served_layouts` gives it, and a named model that does not
+/// serve the frames says which one does.
+#[tokio::test]
+async fn a_server_with_both_models_sends_each_layout_to_its_own() {
+    use posecast::server::models::ModelBackend;
+    let w22 = ModelWeights::random(&ModelConfig::paper(10, 25), 22);
+    let backends = vec![
+        ModelBackend { backend: Box::new(CpuBackend::new(&w22)), fallback: None },
+        ModelBackend { backend: Box::new(model17()), fallback: None },
+    ];
+    let server = TestServer::start_models(backends, ServerOptions::default(), true).await;
+    let frames17: Frames = (0..10).map(|t| (0..51).map(|i| 100.0 + (i * 7 + t * 3) as f64).collect()).collect();
+    let frames22: Frames = (0..10).map(|t| (0..66).map(|i| 100.0 + (i * 5 + t * 2) as f64).collect()).collect();
+    for (frames, model, width, want) in [
+        (&frames17, "tim-h36m17-10-25", 51, run(&model17(), &json!({"frames": frames17}))),
+        (&frames22, "tim-h36m-10-25", 66, run(&CpuBackend::new(&w22), &json!({"frames": frames22}))),
+    ] {
+        let r = server.post(&json!({"frames": frames})).await;
+        assert_eq!(r.status, 200, "{}", r.text());
+        let got: ForecastResponse = serde_json::from_slice(&r.body).unwrap();
+        assert_eq!(got.model, model);
+        assert_eq!(got.frames.as_ref().unwrap()[0].len(), width);
+        assert_eq!(r.text(), serde_json::to_string(&want).unwrap(), "{model}: the library's answer");
+    }
+    let r = server.conn().await.get("/v1/models", &[]).await.unwrap();
+    let listed: Value = serde_json::from_slice(&r.body).unwrap();
+    let models = listed["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2);
+    let widths = |m: &Value| -> Vec<u64> {
+        m["frame_layouts"].as_array().unwrap().iter().map(|l| l["values_per_frame"].as_u64().unwrap()).collect()
+    };
+    assert_eq!((models[0]["name"].as_str(), widths(&models[0])), (Some("tim-h36m-10-25"), vec![66, 96]));
+    assert_eq!((models[1]["name"].as_str(), widths(&models[1])), (Some("tim-h36m17-10-25"), vec![51]));
+    assert_eq!(models[1]["skeleton"], "h36m-17");
+    // Naming the 22-joint model for 51-value frames: the model's own 422, naming the one needed.
+    let r = server.post(&json!({"frames": frames17, "model": "tim-h36m-10-25"})).await;
+    assert_eq!(r.status, 422);
+    let e: Value = serde_json::from_slice(&r.body).unwrap();
+    assert_eq!(e["error"]["code"], "layout_needs_model", "{e}");
+    server.stop().await;
+}

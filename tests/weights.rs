@@ -203,8 +203,8 @@ fn split_file(bytes: &[u8]) -> (serde_json::Map<String, serde_json::Value>, &[u8
 
 /// The parameter tree writes the shipped files back as they are: every tensor's name, dtype,
 /// shape and offset, and the whole data section, to the byte; the metadata as read, plus the
-/// two keys the export has written since these files were made (the skeleton and the TIM
-/// layout, both from the config). safetensors writes `__metadata__` in hash order, so the
+/// two keys the export has written since the first files were made (the skeleton and the TIM
+/// layout, both from the config) where a file lacks them. safetensors writes `__metadata__` in hash order, so the
 /// header's bytes are compared as JSON.
 #[test]
 fn shipped_weights_write_back_to_the_same_tensors_and_metadata() {
@@ -227,9 +227,14 @@ fn shipped_weights_write_back_to_the_same_tensors_and_metadata() {
         let mut meta_back = header_back.remove("__metadata__").unwrap();
         assert_eq!(header, header_back, "{name}: tensor entries");
         assert_eq!(header.len(), 209, "{name}");
-        let added = meta_back.as_object_mut().unwrap();
-        assert_eq!(added.remove("skeleton"), Some("h36m".into()), "{name}");
-        assert_eq!(added.remove("tim_layout"), Some("5-10".into()), "{name}");
+        // A file exported before those keys existed lacks them; a newer one (the clean
+        // 10 -> 25 file) has them, and then they are compared like the rest.
+        for (key, value) in [("skeleton", "h36m"), ("tim_layout", "5-10")] {
+            assert_eq!(meta_back.get(key), Some(&value.into()), "{name}: {key} written");
+            if meta.get(key).is_none() {
+                meta_back.as_object_mut().unwrap().remove(key);
+            }
+        }
         assert_eq!(meta, meta_back, "{name}: metadata");
         // And the written file loads into the same model.
         let again = ModelWeights::from_bytes(&written).unwrap();
