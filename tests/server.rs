@@ -581,6 +581,23 @@ async fn shutdown_finishes_requests_in_flight() {
     s.join(Duration::from_secs(20)).await;
 }
 
+/// A request on a connection the server accepted before it stopped taking new ones, sent just
+/// after the stop began: it is read and answered (`conn::STOP_GRACE`), not met with a closed
+/// connection (what `docker stop` during a burst showed once: curl's exit 52, an empty reply).
+/// The first request makes sure the connection was accepted; the second comes after the stop.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_sent_as_the_stop_begins_on_an_accepted_connection_is_answered() {
+    let mut s = TestServer::cpu(opts()).await;
+    let mut c = Connection::open(&s.url).await.unwrap();
+    assert_eq!(c.post_json("/predict", &[], single(6)).await.unwrap().status, 200);
+    s.request_stop();
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    let r = c.post_json("/predict", &[], single(7)).await.unwrap();
+    assert_eq!(r.status, 200, "{}", r.text());
+    assert!(Connection::open(&s.url).await.is_err(), "still accepting after shutdown began");
+    s.join(Duration::from_secs(20)).await;
+}
+
 /// `posecast serve` on random weights with JSON logs on a free loopback port, plus `extra`
 /// flags: the child, its stderr lines as they come, and the thread that reads them.
 fn spawn_json_server(

@@ -196,8 +196,13 @@ fn over_capacity_response(max: usize) -> Vec<u8> {
     .into_bytes()
 }
 
-/// Serve `router` on `listener` under `limits` until `shutdown` resolves; then stop accepting
-/// and return once every connection has finished its request in flight.
+/// How long an accepted connection is still served after intake stops, so that a request its
+/// client sent just before is read and answered rather than cut off (see [`serve`]).
+pub const STOP_GRACE: Duration = Duration::from_millis(250);
+
+/// Serve `router` on `listener` under `limits` until `shutdown` resolves; then stop accepting,
+/// serve each open connection for [`STOP_GRACE`] more, and return once every connection has
+/// finished its request in flight.
 pub async fn serve<F>(
     listener: TcpListener,
     router: Router,
@@ -272,6 +277,14 @@ where
             tokio::pin!(conn);
             let mut tick = tokio::time::interval(check_interval(&limits));
             let mut stopping = false;
+            // When intake stops, a request may already be on its way on this accepted
+            // connection, its bytes not yet read; hyper's graceful shutdown would close a
+            // connection that has not begun a request head, and its client would get an empty
+            // reply. So the connection goes on being served for STOP_GRACE first (a request
+            // that arrives in it is answered), then shuts down gracefully.
+            let grace = tokio::time::sleep(Duration::ZERO);
+            tokio::pin!(grace);
+            let mut grace_running = false;
             let reason = loop {
                 tokio::select! {
                     r = conn.as_mut() => {
@@ -288,6 +301,11 @@ where
                     }
                     _ = stop.changed(), if !stopping => {
                         stopping = true;
+                        grace.as_mut().reset(tokio::time::Instant::now() + STOP_GRACE);
+                        grace_running = true;
+                    }
+                    _ = grace.as_mut(), if grace_running => {
+                        grace_running = false;
                         conn.as_mut().graceful_shutdown();
                     }
                 }
