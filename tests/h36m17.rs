@@ -8,7 +8,7 @@ mod common;
 
 use std::sync::OnceLock;
 
-use common::TestServer;
+use common::{max_diff, rigid, TestServer};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use posecast::backend::Backend;
 use posecast::config::ModelConfig;
@@ -52,22 +52,8 @@ fn s5_walking17(start: usize, n: usize) -> Option<Frames> {
     )
 }
 
-fn rigid(f: &[f64], q: &Matrix3<f64>, d: Vector3<f64>, s: f64) -> Vec<f64> {
-    f.chunks(3)
-        .flat_map(|p| {
-            let v = q * (Vector3::new(p[0], p[1], p[2]) * s) + d;
-            [v.x, v.y, v.z]
-        })
-        .collect()
-}
-
 fn to64(frames: &[Vec<f32>]) -> Frames {
     frames.iter().map(|f| f.iter().map(|v| *v as f64).collect()).collect()
-}
-
-fn max_diff(a: &[Vec<f32>], b: &[Vec<f64>]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).flat_map(|(x, y)| x.iter().zip(y).map(|(u, v)| (*u as f64 - v).abs())).fold(0.0, f64::max)
 }
 
 fn world() -> Value {

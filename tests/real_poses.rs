@@ -5,6 +5,7 @@
 
 mod common;
 
+use common::{max_diff, rigid};
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use posecast::backend::Backend;
 use posecast::data::h36m::load_sequence;
@@ -35,20 +36,6 @@ fn run(m: &CpuBackend, req: Value) -> ForecastResponse {
 fn err_code(m: &CpuBackend, req: Value) -> (String, String) {
     let e = parse_request(req.to_string().as_bytes(), m.config(), 8).unwrap_err();
     (e.code().to_string(), e.to_string())
-}
-
-fn rigid(f: &[f64], q: &Matrix3<f64>, d: Vector3<f64>, s: f64) -> Vec<f64> {
-    f.chunks(3)
-        .flat_map(|p| {
-            let v = q * (Vector3::new(p[0], p[1], p[2]) * s) + d;
-            [v.x, v.y, v.z]
-        })
-        .collect()
-}
-
-fn max_diff(a: &[Vec<f32>], b: &[Vec<f64>]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).flat_map(|(x, y)| x.iter().zip(y).map(|(u, v)| (*u as f64 - v).abs())).fold(0.0, f64::max)
 }
 
 fn rotations() -> Vec<(Matrix3<f64>, Vector3<f64>)> {

@@ -1267,39 +1267,45 @@ async fn a_slowloris_head_is_cut_off_while_other_clients_are_served() {
     s.stop().await;
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_stalled_upload_gets_408_and_does_not_hold_up_batches() {
+/// Open a raw connection, send `head` (request line and headers, without `expect` and
+/// `content-length`), wait for hyper's 100 Continue (sent when the handler starts reading the
+/// body), send the first 100 bytes of `body` and stall. Meanwhile another client's forecast must
+/// come back within 5 s. Returns that answer, the stalled request's own raw answer once the
+/// server closes the connection, and how long that took from the head.
+async fn stall_an_upload(s: &TestServer, head: &str, body: &str) -> (HttpResponse, RawResponse, Duration) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    // A max delay of 10 s: were the stalled upload counted as "on its way", every forward
-    // would wait that long for it.
-    let o = ServerOptions { max_delay: Duration::from_secs(10), body_read_timeout: Duration::from_secs(3), ..opts() };
-    let s = TestServer::cpu(o).await;
     let stream = tokio::net::TcpStream::connect(s.url.addr).await.unwrap();
     let (mut rd, mut wr) = stream.into_split();
-    let body = single(5);
-    let head = format!(
-        "POST /predict HTTP/1.1\r\nhost: t\r\ncontent-type: application/json\r\nexpect: 100-continue\r\ncontent-length: {}\r\n\r\n",
-        body.len()
-    );
+    let head = format!("{head}expect: 100-continue\r\ncontent-length: {}\r\n\r\n", body.len());
     let started = Instant::now();
     wr.write_all(head.as_bytes()).await.unwrap();
-    // hyper sends 100 Continue when the handler starts reading the body.
     let mut buf = vec![0u8; 4096];
     let n = rd.read(&mut buf).await.unwrap();
     assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 100"), "{:?}", String::from_utf8_lossy(&buf[..n]));
     wr.write_all(&body.as_bytes()[..100]).await.unwrap();
     // The handler is waiting for the rest; another client is answered without waiting.
     let t = Instant::now();
-    let r = s.post(single(6)).await;
+    let beside = s.post(single(6)).await;
     let other = t.elapsed();
-    assert_eq!(r.status, 200, "{}", r.text());
-    assert_close(&r.json().unwrap(), &expected(&single(6)), 1e-5, "beside the stalled upload");
+    assert_eq!(beside.status, 200, "{}", beside.text());
     assert!(other < Duration::from_secs(5), "a forward waited {other:?} for a stalled upload");
-    // The stalled one gets a 408 JSON error after its body deadline, and is closed.
     let mut got = Vec::new();
     tokio::time::timeout(Duration::from_secs(20), rd.read_to_end(&mut got)).await.expect("answered").ok();
     let waited = started.elapsed();
     let r = RawResponse::parse(&got).unwrap_or_else(|| panic!("{:?}", String::from_utf8_lossy(&got)));
+    (beside, r, waited)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_upload_gets_408_and_does_not_hold_up_batches() {
+    // A max delay of 10 s: were the stalled upload counted as "on its way", every forward
+    // would wait that long for it.
+    let o = ServerOptions { max_delay: Duration::from_secs(10), body_read_timeout: Duration::from_secs(3), ..opts() };
+    let s = TestServer::cpu(o).await;
+    let head = "POST /predict HTTP/1.1\r\nhost: t\r\ncontent-type: application/json\r\n";
+    let (beside, r, waited) = stall_an_upload(&s, head, &single(5)).await;
+    assert_close(&beside.json().unwrap(), &expected(&single(6)), 1e-5, "beside the stalled upload");
+    // The stalled one gets a 408 JSON error after its body deadline, and is closed.
     assert_eq!((r.status, r.code().as_str()), (408, "body_read_timeout"));
     assert!(r.head.contains("connection: close"), "{}", r.head);
     assert!(waited >= Duration::from_millis(2900) && waited < Duration::from_secs(15), "408 after {waited:?}");
@@ -1696,30 +1702,12 @@ async fn v2_serves_each_model_under_its_name() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_v2_upload_gets_408_within_the_body_deadline() {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
     // As the POST /predict test: a stalled upload holds up no batch, and is cut off in time.
     let o = ServerOptions { max_delay: Duration::from_secs(10), body_read_timeout: Duration::from_secs(3), ..opts() };
     let s = TestServer::cpu(o).await;
     let name = s.server.model().name.clone();
-    let stream = tokio::net::TcpStream::connect(s.url.addr).await.unwrap();
-    let (mut rd, mut wr) = stream.into_split();
-    let body = infer_body(&[sequence(31, 10, 66)], json!({}));
-    let head =
-        format!("POST /v2/models/{name}/infer HTTP/1.1\r\nhost: t\r\nexpect: 100-continue\r\ncontent-length: {}\r\n\r\n", body.len());
-    let started = Instant::now();
-    wr.write_all(head.as_bytes()).await.unwrap();
-    let mut buf = vec![0u8; 4096];
-    let n = rd.read(&mut buf).await.unwrap();
-    assert!(String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 100"), "{:?}", String::from_utf8_lossy(&buf[..n]));
-    wr.write_all(&body.as_bytes()[..100]).await.unwrap();
-    let t = Instant::now();
-    let r = s.post(single(6)).await;
-    assert_eq!(r.status, 200, "{}", r.text());
-    assert!(t.elapsed() < Duration::from_secs(5), "a forward waited {:?} for a stalled v2 upload", t.elapsed());
-    let mut got = Vec::new();
-    tokio::time::timeout(Duration::from_secs(20), rd.read_to_end(&mut got)).await.expect("answered").ok();
-    let waited = started.elapsed();
-    let r = RawResponse::parse(&got).unwrap_or_else(|| panic!("{:?}", String::from_utf8_lossy(&got)));
+    let head = format!("POST /v2/models/{name}/infer HTTP/1.1\r\nhost: t\r\n");
+    let (_, r, waited) = stall_an_upload(&s, &head, &infer_body(&[sequence(31, 10, 66)], json!({}))).await;
     assert_eq!(r.status, 408);
     // The protocol's body, naming the flag.
     let message = r.json()["error"].as_str().map(str::to_string).unwrap_or_default();

@@ -137,7 +137,7 @@ const fn without<const N: usize>(joints: &[usize], ignored: &[usize]) -> [usize;
 }
 
 /// `0, 1, ..., N - 1`: every joint of an `N`-joint skeleton.
-const fn all_joints<const N: usize>() -> [usize; N] {
+pub(crate) const fn all_joints<const N: usize>() -> [usize; N] {
     let mut out = [0usize; N];
     let mut j = 0;
     while j < N {

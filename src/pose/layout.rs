@@ -13,19 +13,13 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::skeleton::{Skeleton, CMU, CMU_JOINTS, CMU_PREDICTED_JOINTS, FULL_DIM, H36M, JOINTS, MODEL_DIM, PREDICTED_JOINTS};
+use crate::data::skeleton::{
+    all_joints, Skeleton, CMU, CMU_JOINTS, CMU_PREDICTED_JOINTS, FULL_DIM, H36M, JOINTS, MODEL_DIM, PREDICTED_JOINTS,
+};
 
 pub use crate::data::skeleton::H36M17_JOINTS;
 
-static ALL_JOINTS: [usize; CMU_JOINTS] = {
-    let mut out = [0usize; CMU_JOINTS];
-    let mut j = 0;
-    while j < CMU_JOINTS {
-        out[j] = j;
-        j += 1;
-    }
-    out
-};
+static ALL_JOINTS: [usize; CMU_JOINTS] = all_joints();
 
 /// Frame layouts a request may use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -108,6 +108,22 @@ pub fn naive_forward(w: &ModelWeights, input: &[f32], batch: usize) -> Vec<f32> 
     out
 }
 
+/// A frame of xyz triples placed rigidly: each point scaled by `s`, rotated by `q`, moved by `d`.
+pub fn rigid(f: &[f64], q: &nalgebra::Matrix3<f64>, d: nalgebra::Vector3<f64>, s: f64) -> Vec<f64> {
+    f.chunks(3)
+        .flat_map(|p| {
+            let v = q * (nalgebra::Vector3::new(p[0], p[1], p[2]) * s) + d;
+            [v.x, v.y, v.z]
+        })
+        .collect()
+}
+
+/// The largest coordinate difference between two sequences of frames (same shape).
+pub fn max_diff(a: &[Vec<f32>], b: &[Vec<f64>]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).flat_map(|(x, y)| x.iter().zip(y).map(|(u, v)| (*u as f64 - v).abs())).fold(0.0, f64::max)
+}
+
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
