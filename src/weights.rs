@@ -52,7 +52,15 @@ pub enum WeightError {
     Config(#[from] ConfigError),
 }
 
+/// `__metadata__` key of a file of seeded random weights (`posecast random-weights`): the seed.
+pub const RANDOM_SEED_KEY: &str = "random_seed";
+
 impl ModelWeights {
+    /// The seed of seeded random weights (`posecast random-weights`), `None` for any other file.
+    pub fn random_seed(&self) -> Option<&str> {
+        self.metadata.get(RANDOM_SEED_KEY).map(String::as_str)
+    }
+
     /// The recordings the weights were trained on (`__metadata__["train_recordings"]`, written
     /// by `posecast train`); `None` for files that do not say.
     pub fn train_recordings(&self) -> Result<Option<Vec<RecordingRef>>, WeightError> {

@@ -395,3 +395,78 @@ fn data_request_names_what_is_wrong() {
         assert!(err.contains(want), "{args:?}: {err}");
     }
 }
+
+fn random_weights(dir: &std::path::Path, file: &str, args: &[&str]) -> (std::process::Output, std::path::PathBuf) {
+    let out = dir.join(file);
+    let output = bin().args(["random-weights", "--out", out.to_str().unwrap()]).args(args).output().unwrap();
+    (output, out)
+}
+
+#[test]
+fn random_weights_writes_a_servable_model_of_the_shape_asked_that_says_it_is_random() {
+    let dir = tempfile::tempdir().unwrap();
+    let (output, path) = random_weights(dir.path(), "sub/h17.safetensors", &["--layout", "h36m-17", "--seed", "17"]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("RANDOM"), "no warning that the weights are random: {stderr}");
+    let w = ModelWeights::load(&path).unwrap();
+    assert_eq!(w.config.name, "random-tim-h36m17-10-25");
+    assert_eq!((w.config.nodes, w.config.input_n, w.config.output_n), (42, 10, 25));
+    assert_eq!(w.config.skeleton.name, "h36m-17");
+    assert_eq!(w.random_seed(), Some("17"));
+    // The weights are ModelWeights::random's for this config and seed, so the CPU path
+    // forecasts with them what it forecasts with the library's own.
+    let mut config = ModelConfig::paper_for(&posecast::data::skeleton::H36M17, 10, 25);
+    config.name = w.config.name.clone();
+    let want = ModelWeights::random(&config, 17);
+    assert!(w.named_tensors() == want.named_tensors(), "not ModelWeights::random(config, 17)");
+
+    // The same flags and seed give the same weights and metadata (not always the same bytes:
+    // safetensors writes its metadata map in no set order); another seed other weights.
+    let (again, again_path) = random_weights(dir.path(), "again.safetensors", &["--layout", "h36m-17", "--seed", "17"]);
+    assert!(again.status.success());
+    let again = ModelWeights::load(&again_path).unwrap();
+    assert!(again.named_tensors() == w.named_tensors() && again.metadata == w.metadata, "seed 17 twice gave two models");
+    let (other, other_path) = random_weights(dir.path(), "other.safetensors", &["--layout", "h36m-17", "--seed", "18"]);
+    assert!(other.status.success());
+    assert!(ModelWeights::load(&other_path).unwrap().named_tensors() != w.named_tensors(), "seeds 17 and 18 gave the same weights");
+
+    // The variants and datasets `train` makes, each with the shape and name it would have.
+    let (variant, variant_path) =
+        random_weights(dir.path(), "v.safetensors", &["--input-n", "15", "--tim", "5-10-15", "--name", "mine", "--output-n", "10"]);
+    assert!(variant.status.success(), "{}", String::from_utf8_lossy(&variant.stderr));
+    let v = ModelWeights::load(&variant_path).unwrap();
+    assert_eq!((v.config.name.as_str(), v.config.nodes, v.config.input_n, v.config.output_n), ("mine", 66, 15, 10));
+    assert_eq!(v.config.tim_layout().map(|l| l.name()).as_deref(), Some("5-10-15"));
+    let (cmu, cmu_path) = random_weights(dir.path(), "c.safetensors", &["--dataset", "cmu"]);
+    assert!(cmu.status.success(), "{}", String::from_utf8_lossy(&cmu.stderr));
+    assert_eq!(ModelWeights::load(&cmu_path).unwrap().config.nodes, 75);
+
+    // predict serves the file: 51-value frames in, 51 out.
+    let frames: Vec<Vec<f64>> = (0..10).map(|t| (0..51).map(|i| ((i * 7 + t) % 13) as f64 * 10.0).collect()).collect();
+    let req = dir.path().join("req.json");
+    std::fs::write(&req, serde_json::json!({"frames": frames}).to_string()).unwrap();
+    let out = bin().args(["predict", "--weights", path.to_str().unwrap(), "--input", req.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(got["frames"].as_array().unwrap().len(), 25);
+    assert_eq!(got["frames"][0].as_array().unwrap().len(), 51);
+}
+
+#[test]
+fn random_weights_refuses_shapes_train_would_not_make_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, says) in [
+        (&["--dataset", "cmu", "--layout", "h36m-17"][..], "--layout"),
+        (&["--tim", "5-10-15"][..], "input_n"),
+        (&["--input-n", "0"][..], "input_n"),
+        (&["--name", " "][..], "--name"),
+        (&["--tim", "7-9"][..], "7-9"),
+    ] {
+        let (output, path) = random_weights(dir.path(), "w.safetensors", args);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} was accepted");
+        assert!(stderr.contains(says), "{args:?}: the error does not name {says}: {stderr}");
+        assert!(!path.exists(), "{args:?} left a file behind");
+    }
+}

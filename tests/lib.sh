@@ -50,8 +50,8 @@ websockets_venv() {
 }
 
 # Build target/debug/posecast, then serve the shipped weights on the CPU on a free loopback
-# port with JSON logs into LOG, plus FLAGs. Sets SERVER (its PID; stopped on exit, through
-# an EXIT trap) and ADDR (host:port, read from the log's `listening` line), and returns once
+# port with JSON logs into LOG, plus FLAGs (another `--weights` serves a second model). Sets
+# SERVER (its PID; every server started is stopped on exit, through an EXIT trap) and ADDR (host:port, read from the log's `listening` line), and returns once
 # /readyz answers 200. A server that exits, never listens or is not ready within 60 s
 # prints LOG and fails the script.
 serve_posecast() {
@@ -61,7 +61,9 @@ serve_posecast() {
   target/debug/posecast serve --backend cpu --weights weights/tim-h36m-10-25.safetensors \
     --addr 127.0.0.1:0 --log-format json "$@" >"$log" 2>&1 &
   SERVER=$!
-  trap 'kill "$SERVER" 2>/dev/null || true; wait "$SERVER" 2>/dev/null || true' EXIT
+  # Every server this shell started, so that a second call does not leave the first running.
+  SERVERS="${SERVERS:-} $SERVER"
+  trap 'for s in $SERVERS; do kill "$s" 2>/dev/null || true; wait "$s" 2>/dev/null || true; done' EXIT
   ADDR=""
   # Up to 120 s: --demo-data reads the S5 recordings before it listens.
   for _ in $(seq 1 1200); do

@@ -5,7 +5,8 @@
 //   GET /v1/stream/sessions, WS /v1/stream/watch/{session}.
 // Two kinds of playback:
 //   - a window (the demo replay, or a file of exactly one request): its observed frames, then
-//     the forecast over the truth that followed; the slider is the time, the horizon marked;
+//     the forecast over the truth that followed (the clock holds at "now" until the forecast
+//     is in); the slider is the time, the horizon marked;
 //   - live (a longer file): frames play at their rate and each new one is forecast; the slider
 //     is how far ahead the drawn forecast looks;
 //   - watched (a robot's stream session): its frames and forecasts drawn as they arrive, the
@@ -17,16 +18,18 @@
 const TRUTH = "rgb(70, 110, 200)";
 const FORECAST = "rgb(230, 80, 20)";
 const MARK_MS = [80, 160, 320, 400, 560, 1000];
+// How long a window's playback holds at "now" for its forecast before the truth plays on.
+const FORECAST_WAIT_MS = 10000;
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
 
 const state = {
-  model: { name: "", input_n: 10, output_n: 25, fps: 25, horizon_ms: 1000 },
+  model: { name: "", input_n: 10, output_n: 25, fps: 25, horizon_ms: 1000, layouts: [] },
   // Every served model (GET /v1/models), the default first; `model` is the one chosen.
   models: [],
   mode: "window", // "window" | "live"
   // window mode
-  observed: [], truth: [], forecast: [], frameMs: 40,
+  observed: [], truth: [], forecast: [], frameMs: 40, awaiting: null,
   // live mode
   live: null,
   t: 0, playing: false, last: 0,
@@ -342,6 +345,7 @@ async function loadDemoWindow(action, index) {
 // Play the current window from its start; forecast when the last observed frame is reached.
 let pendingForecast = null;
 function playWindow(forecastThunk) {
+  state.awaiting = null;
   state.playing = true;
   state.last = performance.now();
   pendingForecast = forecastThunk;
@@ -349,7 +353,7 @@ function playWindow(forecastThunk) {
 }
 
 // --- live playback -------------------------------------------------------------------------
-function startLive(raw, request) {
+function startLive(raw, request, note) {
   const layout = layoutOf(raw[0], request.layout);
   const fps = request.fps || state.model.fps;
   state.mode = "live";
@@ -375,7 +379,7 @@ function startLive(raw, request) {
   state.last = performance.now();
   state.liveClock = 0;
   document.body.dataset.state = "playing";
-  status(`${raw.length} frames at ${fps} fps (${layout}), forecast as they play`);
+  status(`${raw.length} frames at ${fps} fps (${layout}), forecast as they play${note}`);
 }
 
 // Frames at `fps` whose span covers the model's input (the server's resample::frames_needed):
@@ -422,7 +426,19 @@ function tick(now) {
       if (before < 0 && state.t >= 0 && pendingForecast) {
         const f = pendingForecast;
         pendingForecast = null;
-        f().catch((e) => status(e.message, true));
+        const awaiting = { since: now };
+        state.awaiting = awaiting;
+        f().catch((e) => status(e.message, true)).finally(() => { if (state.awaiting === awaiting) state.awaiting = null; });
+      }
+      // The future plays only once its forecast is in (or refused): a slow answer holds the
+      // clock at "now", for at most FORECAST_WAIT_MS, rather than playing the truth with no
+      // forecast beside it.
+      if (state.awaiting && now - state.awaiting.since < FORECAST_WAIT_MS) {
+        state.tExact = 0;
+        state.t = 0;
+      } else if (state.awaiting) {
+        state.awaiting = null;
+        status(`no forecast within ${FORECAST_WAIT_MS / 1000} s: the truth plays on without it`, true);
       }
       $("time").value = String(state.t);
       if (state.tExact >= state.model.horizon_ms) {
@@ -459,11 +475,12 @@ let onWindowEnd = () => {};
 
 // --- sources -----------------------------------------------------------------------------------
 async function playDemo(action, index) {
+  const note = modelFor("h36m-32", {});
   const raw = (await loadDemoWindow(action, index)).observed;
   state.tExact = Number($("time").value);
   playWindow(async () => {
     await forecastWindow(raw, { fps: state.model.fps });
-    status(`S5 ${action}, window ${index}: forecast received`);
+    status(`S5 ${action}, window ${index}: forecast received${note}`);
   });
   onWindowEnd = () => {
     if (!$("loop").checked || document.querySelector("input[name=source]:checked").value !== "demo") return;
@@ -511,6 +528,7 @@ function fromFile(text) {
 
 async function playFile(text) {
   const { raw, request } = fromFile(text);
+  const note = modelFor(layoutOf(raw[0], request.layout), request);
   const n = framesNeeded(request.fps || state.model.fps);
   if (raw.length <= n) {
     // One request: its observed frames, then its forecast; no truth to compare with.
@@ -526,9 +544,10 @@ async function playFile(text) {
     setRange(start, state.model.horizon_ms, start);
     state.tExact = start;
     onWindowEnd = () => {};
-    playWindow(() => forecastWindow(raw, request).then(() => status("forecast received")));
+    status(`${raw.length} frames (${layout}): forecasting${note}`);
+    playWindow(() => forecastWindow(raw, request).then(() => status(`forecast received${note}`)));
   } else {
-    startLive(raw, request);
+    startLive(raw, request, note);
   }
 }
 
@@ -673,8 +692,24 @@ function withModel(request) {
 }
 
 function chooseModel(m) {
-  state.model = { name: m.name, input_n: m.input_n, output_n: m.output_n, fps: m.fps, horizon_ms: m.horizon_ms };
+  state.model = { name: m.name, input_n: m.input_n, output_n: m.output_n, fps: m.fps, horizon_ms: m.horizon_ms,
+    layouts: (m.frame_layouts || []).map((l) => l.layout) };
   $("model").textContent = `${m.name}: ${m.input_n} frames observed, ${m.horizon_ms} ms forecast (${m.backend})`;
+  $("models").value = m.name;
+  document.body.dataset.model = m.name;
+}
+
+// Frames of `layout` go to a model that takes them: the chosen one when it does, else the
+// first served model that does, which becomes the chosen one (the <select> follows); when no
+// model takes them, the chosen one, whose refusal names the model needed. A request that names
+// its own model keeps it. Returns the note for the status line, "" when nothing changed.
+function modelFor(layout, request) {
+  if (request.model !== undefined || state.models.length < 2 || state.model.layouts.includes(layout)) return "";
+  const other = state.models.find((m) => (m.frame_layouts || []).some((l) => l.layout === layout));
+  if (!other) return "";
+  const was = state.model.name;
+  chooseModel(other);
+  return ` (${other.name}: ${was} does not take ${layout} frames)`;
 }
 
 async function start() {
@@ -692,7 +727,6 @@ async function start() {
     }
     $("models-line").hidden = state.models.length < 2;
     const wanted = state.models.find((m) => m.name === params.get("model")) || state.models[0];
-    sel.value = wanted.name;
     chooseModel(wanted);
     sel.onchange = () => {
       chooseModel(state.models.find((m) => m.name === sel.value));

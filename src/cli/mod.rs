@@ -31,6 +31,7 @@ mod model;
 mod output;
 mod plot_log;
 mod predict;
+mod random_weights;
 mod render;
 mod root_forecast;
 mod runtime;
@@ -72,6 +73,9 @@ enum Command {
     FitRoot(fit_root::FitRootArgs),
     /// Forecast from a JSON request (`{"frames": [...]}` or `{"sequences": [...]}`).
     Predict(predict::PredictArgs),
+    /// Write seeded random weights of any model shape `train` makes, to try a deployment or a
+    /// client without trained weights (their forecasts are meaningless; the file says so).
+    RandomWeights(random_weights::RandomWeightsArgs),
     /// Forecasts per second and latency percentiles of a backend, per batch size.
     Bench(bench::BenchArgs),
     /// Train TIM-GCN on Human3.6M with the paper's recipe (native engine or candle, CPU).
@@ -107,6 +111,7 @@ impl Cli {
             Command::EvalEstimators(args) => eval_estimators::run(args),
             Command::FitRoot(args) => fit_root::run(args),
             Command::Predict(args) => predict::run(args),
+            Command::RandomWeights(args) => random_weights::run(args),
             Command::Bench(args) => bench::run(args),
             #[cfg(feature = "train")]
             Command::Train(args) => train::run(args),

@@ -154,6 +154,9 @@ impl ServeArgs {
         let mut loaded: Vec<(PathBuf, ModelWeights)> = Vec::with_capacity(files.len());
         for path in files {
             let weights = ModelWeights::load(&path).with_context(|| format!("loading {}", path.display()))?;
+            if let Some(seed) = weights.random_seed() {
+                tracing::warn!(file = %path.display(), model = %weights.config.name, seed, "serving RANDOM weights (posecast random-weights): their forecasts are meaningless");
+            }
             forecast::check_model(&weights.config).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             if let Some((other, _)) = loaded.iter().find(|(_, w)| w.config.name == weights.config.name) {
                 bail!(

@@ -6,11 +6,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use posecast::config::TimLayout;
+use posecast::data::skeleton::{CMU, H36M17};
 use posecast::train::{train, EngineKind, TrainOptions};
 
-use super::dataset::DatasetArg;
+use super::dataset::{model_skeleton, DatasetArg, ModelLayout};
 use super::duration::parse_duration;
 
 #[derive(clap::Args)]
@@ -95,15 +96,6 @@ pub struct TrainArgs {
     allow_test_duplicates: bool,
 }
 
-/// `--layout`: which joints a Human3.6M model forecasts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum ModelLayout {
-    #[value(name = "h36m-22")]
-    H36m22,
-    #[value(name = "h36m-17")]
-    H36m17,
-}
-
 /// `--batch`: at least 2 sequences (the batch statistics of BatchNorm need two).
 fn parse_batch(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
@@ -129,13 +121,13 @@ fn parse_minutes(s: &str) -> Result<Duration, String> {
 
 impl TrainArgs {
     fn options(self) -> Result<TrainOptions> {
-        let mut opts = match (self.dataset, self.layout) {
-            (DatasetArg::H36m, None | Some(ModelLayout::H36m22)) => TrainOptions::paper(self.data, self.input_n, self.output_n, self.out),
-            (DatasetArg::H36m, Some(ModelLayout::H36m17)) => TrainOptions::paper_h36m17(self.data, self.input_n, self.output_n, self.out),
-            (DatasetArg::Cmu, None) => TrainOptions::paper_cmu(self.data, self.input_n, self.output_n, self.out),
-            (DatasetArg::Cmu, Some(_)) => {
-                bail!("--layout picks the joints of a Human3.6M model; a CMU-Mocap model forecasts its own 25 joints (leave --layout out)")
-            }
+        let skeleton = model_skeleton(self.dataset, self.layout)?;
+        let mut opts = if skeleton == &CMU {
+            TrainOptions::paper_cmu(self.data, self.input_n, self.output_n, self.out)
+        } else if skeleton == &H36M17 {
+            TrainOptions::paper_h36m17(self.data, self.input_n, self.output_n, self.out)
+        } else {
+            TrainOptions::paper(self.data, self.input_n, self.output_n, self.out)
         };
         opts.tim = TimLayout::parse(&self.tim, self.constant_kernels)?;
         opts.epochs = self.epochs;

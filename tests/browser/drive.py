@@ -21,6 +21,7 @@ when the expectation held.
 --expect forecasts: at least one forecast arrived and was drawn, no error.
 --expect refusal:CODE: frames drawn, no forecast, and one error, which names CODE (said once,
 not once a frame).
+--expect-model NAME: besides, the page's chosen model (data-model) is NAME when it is done.
 """
 
 import argparse
@@ -92,11 +93,13 @@ def page_target(port):
 
 COUNTS = """JSON.stringify((() => { const d = document.body.dataset; return {
   state: d.state, forecasts: +d.forecasts, drawn: +d.framesDrawn, forecast_drawn: +d.forecastFramesDrawn,
-  received: +(d.framesReceived || 0), errors: +d.errors, last_error: d.lastError || null,
+  received: +(d.framesReceived || 0), errors: +d.errors, last_error: d.lastError || null, model: d.model || null,
   status: document.getElementById("status").textContent }; })())"""
 
 
-def satisfied(expect, c):
+def satisfied(expect, model, c):
+    if model is not None and c["model"] != model:
+        return False
     if expect == "forecasts":
         return c["forecasts"] >= 1 and c["forecast_drawn"] >= 1 and c["drawn"] >= 10 and c["errors"] == 0
     code = expect.split(":", 1)[1]
@@ -113,6 +116,8 @@ async def run(args):
             await dt.call("Runtime.enable")
             url = args.url
             query = f"transport={args.transport}"
+            if args.query:
+                query += f"&{args.query}"
             if args.scenario == "watch":
                 query += f"&autoplay=watch&session={args.target}"
             await dt.call("Page.navigate", url=f"{url}?{query}")
@@ -141,7 +146,7 @@ async def run(args):
             deadline = time.monotonic() + args.timeout_s
             while True:
                 counts = json.loads(await dt.evaluate(COUNTS))
-                if satisfied(args.expect, counts) or time.monotonic() > deadline:
+                if satisfied(args.expect, args.expect_model, counts) or time.monotonic() > deadline:
                     break
                 await asyncio.sleep(0.2)
             shot = await dt.call("Page.captureScreenshot", format="png")
@@ -149,7 +154,7 @@ async def run(args):
             png = os.path.join(args.out, f"{args.name or args.scenario}.png")
             with open(png, "wb") as f:
                 f.write(base64.b64decode(shot["data"]))
-            ok = satisfied(args.expect, counts)
+            ok = satisfied(args.expect, args.expect_model, counts)
             print(json.dumps(dict(counts, scenario=args.scenario, target=args.target, transport=args.transport,
                                   expect=args.expect, ok=ok, screenshot=png)), flush=True)
             return 0 if ok else 1
@@ -170,6 +175,8 @@ def main():
     p.add_argument("--name", help="the screenshot's name (default: the scenario's)")
     p.add_argument("--transport", choices=["predict", "stream"], default="predict")
     p.add_argument("--expect", default="forecasts", help="forecasts, or refusal:CODE")
+    p.add_argument("--query", help="more of the page's query string, e.g. model=NAME")
+    p.add_argument("--expect-model", help="the model the page must have chosen (data-model)")
     p.add_argument("--timeout-s", type=float, default=60)
     p.add_argument("scenario", choices=["file", "drop", "watch"])
     p.add_argument("target", help="the file (file, drop) or the session's name (watch)")
