@@ -14,6 +14,7 @@ use posecast::backend::Backend;
 use posecast::config::ModelConfig;
 use posecast::data::h36m::load_sequence;
 use posecast::data::skeleton::{H36M17, H36M17_JOINTS, H36M17_PREDICTED_JOINTS};
+use posecast::eval::estimators::{evaluate_fixture, BASELINES, METHODS_17, METHODS_22};
 use posecast::forecast::{check_layout, forecast, parse_request, served_layouts, ForecastResponse, Layout};
 use posecast::pose::canonical::fit_root;
 use posecast::server::ServerOptions;
@@ -332,4 +333,85 @@ async fn a_server_with_both_models_sends_each_layout_to_its_own() {
     let e: Value = serde_json::from_slice(&r.body).unwrap();
     assert_eq!(e["error"]["code"], "layout_needs_model", "{e}");
     server.stop().await;
+}
+
+/// The mean over windows of the 17-joint MPJPE (mm) of `a` against `b`, frames of 51 values.
+fn mpjpe17(a: &[f64], b: &[f64]) -> f64 {
+    a.chunks(3).zip(b.chunks(3)).map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()).sum::<f64>()
+        / 17.0
+}
+
+/// What eval-estimators' H36M-17 rows and baselines must be for `camera` (frames of 51 values,
+/// camera axes, metres, 25 fps, the person carried at `v` m/ms without turning), window by
+/// window from POST /predict's answer: the root held (that answer moved back by the root's
+/// travel, exact where the fitted root moves at `v`), constant velocity (the answer),
+/// zero-velocity, constant velocity of every joint.
+fn estimator_rows_from_predict(m: &CpuBackend, camera: &Frames, v: Vector3<f64>) -> [[f64; 2]; 4] {
+    let ends: Vec<usize> = (9..camera.len() - 10).collect();
+    let n = ends.len() as f64;
+    let mm = |f: &[f64]| f.iter().map(|x| x * 1000.0).collect::<Vec<f64>>();
+    let mut want = [[0.0; 2]; 4];
+    for e in ends {
+        let req = json!({"frames": &camera[e - 9..=e], "layout": "h36m-17", "coordinates": {"frame": "world", "units": "m", "up": "-y"},
+            "fps": 25, "horizon_ms": 400, "output_fps": 25});
+        let frames = to64(run(m, &req).frames.as_ref().unwrap());
+        for (hi, h) in [5usize, 10].into_iter().enumerate() {
+            let truth = mm(&camera[e + h]);
+            let travel = v * (40.0 * h as f64);
+            let held: Vec<f64> = frames[h - 1].chunks(3).flat_map(|p| [p[0] - travel.x, p[1] - travel.y, p[2] - travel.z]).collect();
+            let cv: Vec<f64> = camera[e].iter().zip(&camera[e - 1]).map(|(l, p)| l + (l - p) * h as f64).collect();
+            want[0][hi] += mpjpe17(&mm(&held), &truth) / n;
+            want[1][hi] += mpjpe17(&mm(&frames[h - 1]), &truth) / n;
+            want[2][hi] += mpjpe17(&mm(&camera[e]), &truth) / n;
+            want[3][hi] += mpjpe17(&mm(&cv), &truth) / n;
+        }
+    }
+    want
+}
+
+#[test]
+fn eval_estimators_scores_an_h36m17_model_as_post_predict_answers_and_beside_the_22_joint_one() {
+    let Some(walk) = s5_walking17(1000, 40) else { return };
+    let m = model17();
+    // A pose estimator's view of S5 walking: camera axes (y down), metres, the person carried
+    // across the view at a constant 1.5 m/s (no turn), 25 fps; and of one of its poses, held
+    // still and carried the same way.
+    let flip = Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0);
+    let v = Vector3::new(0.0015, 0.0, -0.0003); // m per ms
+    let carry = |frames: &Frames| -> Frames {
+        frames.iter().enumerate().map(|(t, f)| rigid(f, &flip, Vector3::new(-0.4, 0.9, 4.0) + v * (40.0 * t as f64), 0.001)).collect()
+    };
+    let points =
+        |camera: &Frames| -> Vec<Vec<[f64; 3]>> { camera.iter().map(|f| f.chunks(3).map(|c| [c[0], c[1], c[2]]).collect()).collect() };
+    let walking = carry(&walk);
+    let still = carry(&vec![walk[0].clone(); 40]);
+    for (name, camera) in [("walking", &walking), ("still", &still)] {
+        let report = evaluate_fixture(&[&m], name, &points(camera), true, None).unwrap();
+        assert_eq!(report.methods, [&METHODS_17[..2], &BASELINES[..]].concat());
+        assert_eq!((report.frames, report.windows, report.mm_per_unit), (40, 21, 1000.0));
+        let want = estimator_rows_from_predict(&m, camera, v);
+        for (row, (got, want)) in report.rows.iter().zip(&want).enumerate() {
+            // The held row's reference is exact only where the fitted root moves at `v`: a
+            // still pose. A walking pose's fitted root also sways with the gait.
+            let tolerance = if row == 0 && name == "walking" { 0.01 * want[1] } else { 0.05 };
+            for (g, w) in got.iter().zip(want) {
+                assert!((g - w).abs() < tolerance, "{name}: {}: {got:?} mm, from POST /predict {want:?}", report.methods[row]);
+            }
+        }
+        assert!(
+            report.rows[0][1] > report.rows[1][1] + 300.0,
+            "{name}: holding a root that travels 600 mm in 400 ms must cost: {:?}",
+            report.rows
+        );
+    }
+
+    // Beside the 22-joint model: its rows first, the same windows, the same H36M-17 rows.
+    let m22 = CpuBackend::new(&ModelWeights::random(&ModelConfig::paper(10, 25), 22));
+    let alone = evaluate_fixture(&[&m], "walking", &points(&walking), true, None).unwrap();
+    let both = evaluate_fixture(&[&m22, &m], "walking", &points(&walking), true, None).unwrap();
+    assert_eq!(both.methods, [&METHODS_22[..3], &METHODS_17[..2], &BASELINES[..]].concat());
+    assert_eq!(both.windows, 21);
+    assert_eq!(&both.rows[3..], &alone.rows[..]);
+    let two = evaluate_fixture(&[&m, &m], "walking", &points(&walking), true, None).unwrap_err().to_string();
+    assert!(two.contains("one skeleton"), "{two}");
 }

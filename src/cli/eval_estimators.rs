@@ -1,10 +1,10 @@
-//! `posecast eval-estimators`: the 22-joint model on real pose-estimator output (H36M-17
-//! fixtures), beside zero- and constant velocity.
+//! `posecast eval-estimators`: the models on real pose-estimator output (H36M-17 fixtures),
+//! beside zero- and constant velocity ([`posecast::eval::estimators`]).
 
 use std::path::PathBuf;
 
 use anyhow::Result;
-use posecast::backend::BackendKind;
+use posecast::backend::{Backend, BackendKind};
 use posecast::eval::estimators::{evaluate_fixture, load_fixture};
 
 use super::model::load_backend;
@@ -13,8 +13,10 @@ use super::root_forecast::RootForecastArg;
 
 #[derive(clap::Args)]
 pub struct EvalEstimatorsArgs {
-    #[arg(long)]
-    weights: PathBuf,
+    /// A weight file: the 22-joint model, an H36M-17 one, or, repeated, one of each (their
+    /// rows in this order).
+    #[arg(long = "weights", required = true)]
+    weights: Vec<PathBuf>,
     /// Fixture files (`{"units", "frames": [[51 numbers], ...]}`), e.g.
     /// ../shared/fixtures/pose-estimators/mhformer_sample_video_3d.json.
     #[arg(long = "fixture", required = true)]
@@ -28,13 +30,14 @@ pub struct EvalEstimatorsArgs {
 }
 
 pub fn run(args: EvalEstimatorsArgs) -> Result<()> {
-    let model = load_backend(&args.weights, BackendKind::Cpu, None)?;
+    let models = args.weights.iter().map(|w| load_backend(w, BackendKind::Cpu, None)).collect::<Result<Vec<_>>>()?;
+    let models: Vec<&dyn Backend> = models.iter().map(|m| m.as_ref()).collect();
     let root = args.root_forecast.load()?;
     let mut reports = Vec::new();
     for path in &args.fixtures {
         let (frames, units) = load_fixture(path)?;
         let name = path.file_stem().map_or("fixture".into(), |s| s.to_string_lossy().into_owned());
-        let report = evaluate_fixture(model.as_ref(), &name, &frames, units == "m", root.as_ref())?;
+        let report = evaluate_fixture(&models, &name, &frames, units == "m", root.as_ref())?;
         // Tables as each fixture is scored; JSON once, as one array.
         if !args.json {
             print!("{}", report.table(args.markdown));

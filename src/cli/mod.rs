@@ -65,8 +65,9 @@ enum Command {
     /// Draw a forecast on a Human3.6M S5 test window over the truth: a strip of poses at
     /// 0 ... 1000 ms from the front and the side (PNG), and optionally the window as a GIF.
     Render(render::RenderArgs),
-    /// Score the 22-joint model on real pose-estimator output (H36M-17 JSON fixtures, camera
-    /// axes, y down): a sliding window, 200 and 400 ms ahead, against zero- and constant velocity.
+    /// Score the 22-joint model, an H36M-17 one or both on real pose-estimator output (H36M-17
+    /// JSON fixtures, camera axes, y down): a sliding window, 200 and 400 ms ahead, against zero-
+    /// and constant velocity.
     EvalEstimators(eval_estimators::EvalEstimatorsArgs),
     /// Fit the learned root forecast for world-frame requests on Human3.6M's training
     /// subjects (ridge regression, its penalty chosen on S11) and score it on S5.

@@ -1,49 +1,69 @@
-//! Real pose-estimator output through the 22-joint model (`posecast eval-estimators`).
+//! Real pose-estimator output through the models (`posecast eval-estimators`).
 //!
 //! `../shared/fixtures/pose-estimators/` holds H36M-17 sequences from MHFormer and MotionBERT
-//! on real videos (camera axes, y down). There is no H36M-17 model yet, so each window goes
-//! through the 22-joint model the way the prototype did (`../shared/notes/real-input-prototype.md`):
-//! every frame canonicalised from its pelvis, hips and spine ([`crate::pose::canonical`]), its 16
-//! bones set to the reference lengths, the 15 joints H36M-17 lacks (spine base, toes, hand ends,
-//! the duplicated joints) placed from the reference skeleton's rest pose relative to their
-//! parents, the 22 predicted joints forecast, and the 17 joints given back the sequence's own
-//! bone lengths (medians over the window) and placed with the root held at the last observed
-//! frame, or moved at the root forecast's constant velocity. Scored over the 17 joints against
-//! the sequence's own later frames, beside zero-velocity and constant velocity of every joint.
+//! on real videos (camera axes, y down). Every window of the sequence is forecast by each model
+//! given, scored over the 17 joints against the sequence's own later frames, beside
+//! zero-velocity and constant velocity of every joint. Two kinds of model:
 //!
-//! The videos' frame rate is not recorded; frames are taken as 25 fps (no resampling), so
-//! 200 and 400 ms are 5 and 10 frames ahead. MotionBERT's output is in normalised image units:
-//! its errors are scaled to mm so that its median thigh is the reference's 442.9 mm.
+//! - **An H36M-17 model** (`train --layout h36m-17`) takes these frames as they are, so each
+//!   window goes through the server's own world-frame path ([`crate::forecast::prepare_with`]
+//!   and [`crate::forecast::forecast`], what `POST /predict` answers): canonicalised from
+//!   pelvis, hips and spine, its bones set to the reference lengths, forecast, given back its
+//!   own bone lengths and placed with the root held at the last observed frame (the same
+//!   request with its fitted velocity set to zero), moved at constant velocity, or by the
+//!   learned root forecast.
+//! - **The 22-joint model** cannot take H36M-17 frames (the server answers
+//!   `layout_needs_model`), so each window is made into 32 joints the way the prototype did
+//!   (`../shared/notes/real-input-prototype.md`): every frame canonicalised
+//!   ([`crate::pose::canonical`]), its 16 bones set to the reference lengths, the 15 joints
+//!   H36M-17 lacks (spine base, toes, hand ends, the duplicated joints) placed from the
+//!   reference skeleton's rest pose relative to their parents, the 22 predicted joints
+//!   forecast, and the 17 joints given back the sequence's own bone lengths (medians over the
+//!   window) and placed as above. Its first row is that round trip alone, with no model.
+//!
+//! Every model scores the same windows: those the longest `input_n` fits. The videos' frame
+//! rate is not recorded; frames are taken as 25 fps (no resampling), so 200 and 400 ms are 5
+//! and 10 frames ahead. MotionBERT's output is in normalised image units: its errors are scaled
+//! to mm so that its median thigh is the reference's 442.9 mm.
 
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::backend::Backend;
 use crate::data::fk::forward_kinematics;
-use crate::data::skeleton::{DUPLICATED_FROM, DUPLICATE_JOINTS, EXPMAP_VALUES, JOINTS, PARENT, PREDICTED_JOINTS};
+use crate::data::skeleton::{DUPLICATED_FROM, DUPLICATE_JOINTS, EXPMAP_VALUES, H36M, H36M17, JOINTS, PARENT, PREDICTED_JOINTS};
+use crate::forecast::{forecast, prepare_with, ForecastRequest, Prepared};
 use crate::pose::axes::{Axes, Units, Up};
 use crate::pose::canonical::{fit_root, RootPose};
 use crate::pose::layout::{Layout, H36M17_JOINTS};
 use crate::pose::learned_root::LearnedRoot;
 use crate::pose::retarget;
-use crate::pose::root::{extrapolate, fit_velocity, ROOT_FIT_FRAMES};
+use crate::pose::root::{extrapolate, fit_velocity, RootVelocity, ROOT_FIT_FRAMES};
 use crate::pose::{add, norm, sub, Point};
 
 /// Horizons scored, in model frames (40 ms).
 pub const HORIZON_FRAMES: [usize; 2] = [5, 10];
 
-/// The rows, in order; the learned one only with a learned root forecast.
-pub const METHODS: [&str; 6] = [
+/// The 22-joint model's rows, in order; the learned one only with a learned root forecast.
+pub const METHODS_22: [&str; 4] = [
     "round trip alone (no model, last observed frame)",
     "posecast 22-joint model, root held at the last frame",
     "posecast 22-joint model, constant-velocity root forecast",
     "posecast 22-joint model, learned root forecast",
-    "zero-velocity (last observed pose held)",
-    "constant velocity of every joint",
 ];
-const LEARNED_ROW: usize = 3;
+/// An H36M-17 model's rows (through the server's path), in order; the learned one only with a
+/// learned root forecast that fits the model.
+pub const METHODS_17: [&str; 3] = [
+    "posecast H36M-17 model, root held at the last frame",
+    "posecast H36M-17 model, constant-velocity root forecast",
+    "posecast H36M-17 model, learned root forecast",
+];
+/// The baselines' rows, after every model's.
+pub const BASELINES: [&str; 2] = ["zero-velocity (last observed pose held)", "constant velocity of every joint"];
+const LEARNED_ROW_22: usize = 3;
 
 #[derive(Debug, Serialize)]
 pub struct FixtureReport {
@@ -52,7 +72,8 @@ pub struct FixtureReport {
     pub windows: usize,
     /// mm per unit of the file (1000 for metres; from the thigh for unknown scales).
     pub mm_per_unit: f64,
-    /// The rows' names ([`METHODS`], less the learned row without a learned root forecast).
+    /// The rows' names: each model's ([`METHODS_22`], [`METHODS_17`]; less the learned row
+    /// without a learned root forecast that fits it), in the order given, then [`BASELINES`].
     pub methods: Vec<String>,
     /// Per method: MPJPE (mm, 17 joints) at 200 and 400 ms (the round trip: at 0 ms, twice).
     pub rows: Vec<Vec<f64>>,
@@ -104,24 +125,44 @@ fn mpjpe(a: &[Point], b: &[Point]) -> f64 {
     a.iter().zip(b).map(|(p, q)| norm(sub(*p, *q))).sum::<f64>() / a.len() as f64
 }
 
-/// Slide a window over one sequence (camera axes, y down, `units` as in the file), forecast,
-/// and score.
+/// One fixture in posecast's axes and mm, with the windows every model scores.
+struct Sequence<'a> {
+    name: &'a str,
+    /// Every frame, 17 joints, posecast's axes (y up), mm.
+    world: Vec<Vec<Point>>,
+    /// The last observed frame of each window.
+    ends: Vec<usize>,
+}
+
+/// Slide a window over one sequence (camera axes, y down, `units` as in the file), forecast it
+/// with each model, in order, and score.
 pub fn evaluate_fixture(
-    model: &dyn Backend,
+    models: &[&dyn Backend],
     name: &str,
     frames: &[Vec<Point>],
     metres: bool,
     root: Option<&LearnedRoot>,
 ) -> Result<FixtureReport> {
-    let c = model.config();
-    let root = root.filter(|r| r.fits_model(c));
-    let (n_in, t_len) = (c.input_n, c.seq_len());
     let max_h = *HORIZON_FRAMES.iter().max().unwrap_or(&10);
-    if c.output_n < max_h {
-        bail!("model {} forecasts {} frames; this needs {max_h}", c.name, c.output_n);
+    let mut n_in = 0;
+    for (i, m) in models.iter().enumerate() {
+        let c = m.config();
+        if c.output_n < max_h {
+            bail!("model {} forecasts {} frames; this needs {max_h}", c.name, c.output_n);
+        }
+        if c.fps != 25 {
+            bail!("model {} runs at {} fps; the fixtures are taken as 25 fps", c.name, c.fps);
+        }
+        if c.skeleton != &H36M && c.skeleton != &H36M17 {
+            bail!("model {} is a {} model: this comparison runs Human3.6M's 22-joint and H36M-17 models", c.name, c.skeleton.dataset);
+        }
+        if let Some(other) = models[..i].iter().find(|o| o.config().skeleton == c.skeleton) {
+            bail!("models {} and {} have one skeleton ({}): give one of each", other.config().name, c.name, c.skeleton.name);
+        }
+        n_in = n_in.max(c.input_n);
     }
-    if c.skeleton != &crate::data::skeleton::H36M {
-        bail!("model {} is not a 22-joint Human3.6M model: this comparison runs the 22-joint model on 17-joint input", c.name);
+    if models.is_empty() {
+        bail!("no model to score");
     }
     let bones = retarget::bones(Layout::H36m17).context("H36M-17 bones")?;
     let axes = Axes { units: Units::Millimetres, up: Up::MinusY };
@@ -130,20 +171,102 @@ pub fn evaluate_fixture(
     let thigh = retarget::median_lengths(&converted, &bones)[1];
     let mm_per_unit = if metres { 1000.0 } else { bones[1].length / thigh };
     let world: Vec<Vec<Point>> = converted.iter().map(|f| f.iter().map(|p| p.map(|v| v * mm_per_unit)).collect()).collect();
-    let rest = rest_pose();
-    let reference = retarget::reference_lengths(&bones);
     let ends: Vec<usize> = (n_in - 1..world.len().saturating_sub(max_h)).collect();
     if ends.is_empty() {
         bail!("{name}: {} frames are too few for a window of {n_in} and {max_h} ahead", world.len());
     }
+    let seq = Sequence { name, world, ends };
+    let mut methods = Vec::new();
+    let mut rows = Vec::new();
+    for model in models {
+        let (m, r) = if model.config().skeleton == &H36M17 { rows_h36m17(*model, &seq, root)? } else { rows_22(*model, &seq, root)? };
+        methods.extend(m);
+        rows.extend(r);
+    }
+    let mut baselines = vec![vec![0.0; HORIZON_FRAMES.len()]; BASELINES.len()];
+    for &e in &seq.ends {
+        let (last, prev) = (&seq.world[e], &seq.world[e - 1]);
+        for (hi, &h) in HORIZON_FRAMES.iter().enumerate() {
+            let truth = &seq.world[e + h];
+            let cv: Vec<Point> = last.iter().zip(prev).map(|(l, p)| [0, 1, 2].map(|a| l[a] + (l[a] - p[a]) * h as f64)).collect();
+            baselines[0][hi] += mpjpe(last, truth);
+            baselines[1][hi] += mpjpe(&cv, truth);
+        }
+    }
+    let n = seq.ends.len() as f64;
+    methods.extend(BASELINES.iter().map(|m| m.to_string()));
+    rows.extend(baselines.into_iter().map(|r| r.into_iter().map(|v| v / n).collect::<Vec<f64>>()));
+    Ok(FixtureReport { name: name.to_string(), frames: seq.world.len(), windows: seq.ends.len(), mm_per_unit, methods, rows })
+}
+
+/// An H36M-17 model's rows: every window as one world-frame request through the server's
+/// path, forecast three ways (root held, constant velocity, learned where it fits).
+fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
+    let c = model.config();
+    let n_in = c.input_n;
+    let max_h = *HORIZON_FRAMES.iter().max().unwrap_or(&10);
+    let sequences: Vec<Vec<Vec<f64>>> =
+        seq.ends.iter().map(|&e| seq.world[e + 1 - n_in..=e].iter().map(|f| f.iter().flatten().copied().collect()).collect()).collect();
+    let request = serde_json::json!({
+        "sequences": sequences,
+        "layout": Layout::H36m17.name(),
+        "coordinates": {"frame": "world", "units": "mm", "up": "+y"},
+        "fps": 25,
+        "horizon_ms": max_h * 40,
+        "output_fps": 25,
+    });
+    let prepare = |root: Option<&LearnedRoot>| -> Result<Prepared> {
+        let req: ForecastRequest = serde_json::from_value(request.clone()).context("the fixture's request")?;
+        prepare_with(req, c, seq.ends.len(), root).map_err(|e| anyhow::anyhow!("{}: {e}", seq.name))
+    };
+    let constant = prepare(None)?;
+    let mut held = constant.clone();
+    for s in &mut held.sequences {
+        let world = s.restore.as_mut().and_then(|r| r.world.as_mut()).context("a world-frame request without its root")?;
+        world.velocity = RootVelocity { linear: Vector3::zeros(), angular: Vector3::zeros() };
+        world.learned = None;
+    }
+    let learned = root.filter(|r| r.fits_model(c)).map(|r| prepare(Some(r))).transpose()?;
+    let mut methods = Vec::new();
+    let mut rows = Vec::new();
+    for (method, prepared) in METHODS_17.iter().zip([Some(&held), Some(&constant), learned.as_ref()]) {
+        let Some(prepared) = prepared else { continue };
+        let response = forecast(model, prepared).map_err(|e| anyhow::anyhow!("{}: {e}", seq.name))?;
+        let (Some(times), Some(out)) = (&response.times_ms, &response.sequences) else {
+            bail!("{}: the world-frame response has no times_ms or sequences", seq.name);
+        };
+        let mut row = vec![0.0; HORIZON_FRAMES.len()];
+        for (hi, &h) in HORIZON_FRAMES.iter().enumerate() {
+            let k = times.iter().position(|t| (t - h as f64 * 40.0).abs() < 1e-6).context("a horizon missing from the response")?;
+            for (&e, frames) in seq.ends.iter().zip(out) {
+                let forecast: Vec<Point> = frames[k].chunks(3).map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect();
+                row[hi] += mpjpe(&forecast, &seq.world[e + h]);
+            }
+            row[hi] /= seq.ends.len() as f64;
+        }
+        methods.push(method.to_string());
+        rows.push(row);
+    }
+    Ok((methods, rows))
+}
+
+/// The 22-joint model's rows: the round trip alone, then the forecast placed three ways.
+fn rows_22(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
+    let c = model.config();
+    let root = root.filter(|r| r.fits_model(c));
+    let (n_in, t_len) = (c.input_n, c.seq_len());
+    let (name, world) = (seq.name, &seq.world);
+    let bones = retarget::bones(Layout::H36m17).context("H36M-17 bones")?;
+    let rest = rest_pose();
+    let reference = retarget::reference_lengths(&bones);
     struct Window {
         poses: Vec<RootPose>,
         own: Vec<f64>,
     }
-    let mut input = Vec::with_capacity(ends.len() * c.nodes * n_in);
-    let mut windows = Vec::with_capacity(ends.len());
+    let mut input = Vec::with_capacity(seq.ends.len() * c.nodes * n_in);
+    let mut windows = Vec::with_capacity(seq.ends.len());
     let mut round_trip = 0.0;
-    for &e in &ends {
+    for &e in &seq.ends {
         let obs = &world[e + 1 - n_in..=e];
         let mut poses = Vec::with_capacity(n_in);
         let mut canon = Vec::with_capacity(n_in);
@@ -168,10 +291,10 @@ pub fn evaluate_fixture(
         round_trip += mpjpe(&placed, &obs[n_in - 1]);
         windows.push(Window { poses, own });
     }
-    let out = model.forward(&input, ends.len())?;
+    let out = model.forward(&input, seq.ends.len())?;
     let times: Vec<f64> = (0..n_in).map(|k| k as f64 * 40.0).collect();
-    let mut rows = vec![vec![0.0; HORIZON_FRAMES.len()]; METHODS.len()];
-    for (b, (&e, w)) in ends.iter().zip(&windows).enumerate() {
+    let mut rows = vec![vec![0.0; HORIZON_FRAMES.len()]; METHODS_22.len()];
+    for (b, (&e, w)) in seq.ends.iter().zip(&windows).enumerate() {
         let pred = &out[b * c.nodes * t_len..(b + 1) * c.nodes * t_len];
         let velocity = fit_velocity(&w.poses, &times, ROOT_FIT_FRAMES);
         let learned = root.and_then(|r| r.forecast(&w.poses));
@@ -190,35 +313,23 @@ pub fn evaluate_fixture(
             let held: Vec<Point> = own.iter().map(|p| last_pose.to_world(*p)).collect();
             let moved_pose = extrapolate(&last_pose, &velocity, h as f64 * 40.0);
             let moved: Vec<Point> = own.iter().map(|p| moved_pose.to_world(*p)).collect();
-            let last = &world[e];
-            let prev = &world[e - 1];
-            let cv: Vec<Point> = last.iter().zip(prev).map(|(l, p)| [0, 1, 2].map(|a| l[a] + (l[a] - p[a]) * h as f64)).collect();
             rows[1][hi] += mpjpe(&held, truth);
             rows[2][hi] += mpjpe(&moved, truth);
             if let Some(path) = &learned {
                 let placed: Vec<Point> = own.iter().map(|p| path[h - 1].to_world(*p)).collect();
-                rows[LEARNED_ROW][hi] += mpjpe(&placed, truth);
+                rows[LEARNED_ROW_22][hi] += mpjpe(&placed, truth);
             }
-            rows[4][hi] += mpjpe(last, truth);
-            rows[5][hi] += mpjpe(&cv, truth);
         }
     }
-    let n = ends.len() as f64;
+    let n = seq.ends.len() as f64;
     for row in rows.iter_mut().skip(1) {
         for v in row.iter_mut() {
             *v /= n;
         }
     }
     rows[0] = vec![round_trip / n; HORIZON_FRAMES.len()];
-    let keep: Vec<usize> = (0..METHODS.len()).filter(|&i| root.is_some() || i != LEARNED_ROW).collect();
-    Ok(FixtureReport {
-        name: name.to_string(),
-        frames: world.len(),
-        windows: ends.len(),
-        mm_per_unit,
-        methods: keep.iter().map(|&i| METHODS[i].to_string()).collect(),
-        rows: keep.iter().map(|&i| rows[i].clone()).collect(),
-    })
+    let keep: Vec<usize> = (0..METHODS_22.len()).filter(|&i| root.is_some() || i != LEARNED_ROW_22).collect();
+    Ok((keep.iter().map(|&i| METHODS_22[i].to_string()).collect(), keep.iter().map(|&i| rows[i].clone()).collect()))
 }
 
 impl FixtureReport {
