@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::backend::{Backend, RunningKind};
-use crate::pose::learned_root::LearnedRoot;
+use crate::pose::root::RootForecast;
 
 /// Medians (ms) of each phase of a request, over `calls` runs.
 #[derive(Debug, Clone, Serialize)]
@@ -28,7 +28,7 @@ pub struct RequestPhases {
 
 /// Time a request body end to end on `model` for about `seconds` (after a short warm-up), its
 /// world-frame sequences' root forecast by `root` as the server's (`None`: constant velocity).
-pub fn bench_request(model: &dyn Backend, body: &[u8], seconds: f64, root: Option<&LearnedRoot>) -> Result<RequestPhases> {
+pub fn bench_request(model: &dyn Backend, body: &[u8], seconds: f64, root: &RootForecast) -> Result<RequestPhases> {
     use crate::forecast::{prepare_with, ForecastRequest};
     let c = model.config();
     let once = || -> Result<[f64; 6]> {

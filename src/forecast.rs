@@ -10,9 +10,10 @@
 //!   `null` joints filled over time, the caller's units and axes to posecast's, resampled to the
 //!   model's clock, and for `"frame": "world"` canonicalised (root placement fitted to the
 //!   hips and spine) and retargeted to the reference bones. [`Restore`] keeps what the response
-//!   needs to undo it: the caller's bone lengths, the root's placement and its forecast (the
-//!   learned map of [`crate::pose::learned_root`] when [`prepare_with`] is given one that fits
-//!   the model, else constant velocity, [`crate::pose::root`]), the caller's clock and axes.
+//!   needs to undo it: the caller's bone lengths, the root's placement and its forecast (as
+//!   the [`RootForecast`] given to [`prepare_with`] chooses: held, constant velocity, or the
+//!   learned map of [`crate::pose::learned_root`] where it fits the model), the caller's clock
+//!   and axes.
 //!
 //! Which layouts a model serves is [`check_layout`]'s answer alone: a model's skeleton's
 //! `model_layout` and `full_layout` ([`crate::data::skeleton`]). The 22-joint Human3.6M model
@@ -29,10 +30,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::pose::axes::{Axes, Units, Up};
 use crate::pose::canonical::{fit_root, fit_root_at_pelvis, RootPose};
-use crate::pose::learned_root::LearnedRoot;
 use crate::pose::resample::{self, TimingError};
 use crate::pose::retarget::{self, Bone};
-use crate::pose::root::{self as root_motion, RootVelocity};
+use crate::pose::root::{self as root_motion, RootForecast, RootVelocity};
 use crate::pose::Point;
 
 use crate::backend::{Backend, BackendError};
@@ -233,8 +233,9 @@ pub struct WorldRestore {
     /// The root's placement in the last observed frame, and its fitted velocity.
     pub last: RootPose,
     pub velocity: RootVelocity,
-    /// The learned root forecast's placements, one per model frame, where one was given that
-    /// fits the model ([`LearnedRoot::fits`]); else the root moves at `velocity`.
+    /// The learned root forecast's placements, one per model frame, where it was chosen and
+    /// fits the model ([`crate::pose::learned_root::LearnedRoot::fits`]); else the root moves
+    /// at `velocity` (zero when held).
     pub learned: Option<Vec<RootPose>>,
 }
 
@@ -401,16 +402,16 @@ pub fn check_frame(frame: &RawFrame, layout: Option<Layout>, config: &ModelConfi
 
 /// Validate a request against the model and convert it to model inputs.
 pub fn prepare(req: ForecastRequest, config: &ModelConfig, max_sequences: usize) -> Result<Prepared, RequestError> {
-    prepare_with(req, config, max_sequences, None)
+    prepare_with(req, config, max_sequences, &RootForecast::ConstantVelocity)
 }
 
-/// [`prepare`], with world-frame sequences' root forecast by `root` where it fits the model
-/// (constant velocity otherwise: [`crate::pose::root`]).
+/// [`prepare`], with world-frame sequences' root forecast as `root` chooses (held, constant
+/// velocity, or the learned map where it fits the model: [`crate::pose::root`]).
 pub fn prepare_with(
     mut req: ForecastRequest,
     config: &ModelConfig,
     max_sequences: usize,
-    root: Option<&LearnedRoot>,
+    root: &RootForecast,
 ) -> Result<Prepared, RequestError> {
     let extended = req.layout.is_some()
         || req.coordinates.is_some()
@@ -588,7 +589,7 @@ fn prepare_extended(
     times: &[f64],
     coordinates: Coordinates,
     config: &ModelConfig,
-    root: Option<&LearnedRoot>,
+    root: &RootForecast,
 ) -> Result<SequenceInput, RequestError> {
     let n_in = config.input_n;
     let frame_ms = config.frame_ms() as f64;
@@ -657,8 +658,8 @@ fn prepare_extended(
             let own_lengths = retarget::median_lengths(&canonical, &bones);
             let reference = retarget::reference_lengths(&bones);
             let model_frames: Vec<Vec<Point>> = canonical.iter().map(|f| retarget::with_lengths(f, &bones, &reference)).collect();
-            let velocity = root_motion::fit_velocity(&poses, &model_times, root_motion::ROOT_FIT_FRAMES);
-            let learned = root.filter(|r| r.fits_model(config)).and_then(|r| r.forecast(&poses));
+            let velocity = root.velocity(&poses, &model_times);
+            let learned = root.learned_path(&poses, config);
             (model_frames, Some(WorldRestore { bones, own_lengths, last: poses[n_in - 1], velocity, learned }))
         }
     };

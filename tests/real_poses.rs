@@ -342,7 +342,8 @@ fn learned_root() -> posecast::pose::learned_root::LearnedRoot {
 
 fn run_with_root(m: &CpuBackend, req: Value, root: &posecast::pose::learned_root::LearnedRoot) -> ForecastResponse {
     let req = posecast::forecast::read_json(req.to_string().as_bytes()).unwrap();
-    let p = posecast::forecast::prepare_with(req, m.config(), 8, Some(root)).unwrap_or_else(|e| panic!("{e}"));
+    let root = posecast::pose::root::RootForecast::Learned(root.clone());
+    let p = posecast::forecast::prepare_with(req, m.config(), 8, &root).unwrap_or_else(|e| panic!("{e}"));
     forecast(m, &p).unwrap()
 }
 
@@ -391,7 +392,7 @@ fn with_the_learned_root_forecast_the_root_follows_the_map_wherever_the_window_i
 
 /// A server given the learned root forecast (`serve --root-forecast`) answers world-frame
 /// requests with it, as `forecast::prepare_with` does, and lists it in `/v1/models`; one without
-/// it uses constant velocity and says so.
+/// it uses constant velocity and says so; one told `held` keeps the root where it was.
 #[tokio::test]
 async fn a_server_answers_world_frame_requests_with_its_root_forecast() {
     use common::TestServer;
@@ -404,7 +405,10 @@ async fn a_server_answers_world_frame_requests_with_its_root_forecast() {
         .map(|(k, f)| rigid(f, &Matrix3::identity(), Vector3::new(0.8 * 40.0 * k as f64, 0.0, 0.0), 1.0))
         .collect();
     let body = json!({"frames": world, "coordinates": {"frame": "world"}});
-    let opts = ServerOptions { root_forecast: Some(std::sync::Arc::new(root.clone())), ..ServerOptions::default() };
+    let opts = ServerOptions {
+        root_forecast: std::sync::Arc::new(posecast::pose::root::RootForecast::Learned(root.clone())),
+        ..ServerOptions::default()
+    };
     for (opts, want, listed) in [
         (opts, run_with_root(&model(), body.clone(), &root), json!({"kind": "learned", "steps": 25, "fps": 25})),
         (ServerOptions::default(), run(&model(), body.clone()), json!({"kind": "constant-velocity"})),
@@ -417,5 +421,28 @@ async fn a_server_answers_world_frame_requests_with_its_root_forecast() {
         assert_eq!(models["models"][0]["root_forecast"], listed);
         server.stop().await;
     }
-    assert_ne!(run_with_root(&model(), body.clone(), &root).root, run(&model(), body).root);
+    assert_ne!(run_with_root(&model(), body.clone(), &root).root, run(&model(), body.clone()).root);
+
+    // `--root-forecast held`: the root stays where the last frame has it (x = 0.8 mm/ms x
+    // 360 ms), and the forecast is constant velocity's moved back by the root's travel (a
+    // 32-joint window without a turn: the fitted angular velocity is zero).
+    let held = ServerOptions { root_forecast: std::sync::Arc::new(posecast::pose::root::RootForecast::Held), ..ServerOptions::default() };
+    let server = TestServer::start(Box::new(model()), None, held, true).await;
+    let r = server.conn().await.post_json("/predict", &[], body.to_string()).await.unwrap();
+    assert_eq!(r.status, 200, "{}", r.text());
+    let got: ForecastResponse = serde_json::from_str(&r.text()).unwrap();
+    let models: Value = server.conn().await.get("/v1/models", &[]).await.unwrap().json().unwrap();
+    assert_eq!(models["models"][0]["root_forecast"], json!({"kind": "held"}));
+    server.stop().await;
+    for p in got.root.as_ref().unwrap() {
+        assert!((p[0] - 288.0).abs() < 0.01 && p[1].abs() < 0.01 && p[2].abs() < 0.01, "the held root moved: {p:?}");
+    }
+    let moving = run(&model(), body);
+    let times = got.times_ms.as_ref().unwrap();
+    for ((h, m), t) in got.frames.as_ref().unwrap().iter().zip(moving.frames.as_ref().unwrap()).zip(times) {
+        for (k, (a, b)) in h.iter().zip(m).enumerate() {
+            let travel = if k % 3 == 0 { 0.8 * t } else { 0.0 };
+            assert!((*a as f64 + travel - *b as f64).abs() < 0.05, "at {t} ms, value {k}: held {a} + {travel} against {b}");
+        }
+    }
 }

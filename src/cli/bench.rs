@@ -62,7 +62,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
     if let Some(path) = &args.request {
         let body = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let r = bench_request(model.as_ref(), &body, args.seconds, args.root_forecast.load()?.as_ref())?;
+        let r = bench_request(model.as_ref(), &body, args.seconds, &args.root_forecast.load()?)?;
         if args.json {
             println!("{}", serde_json::to_string(&r)?);
         } else {

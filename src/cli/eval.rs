@@ -159,7 +159,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
         if skeleton != &H36M || args.layout.is_some() {
             bail!("--frame world scores 32-joint world poses of a 22-joint model (no --layout, no H36M-17 model)");
         }
-        let report = eval::world::evaluate_world(model.as_ref(), &args.data, &actions, args.root_forecast.load()?.as_ref())?;
+        // The table has a row for the root held and for constant velocity whatever the choice;
+        // the learned map's rows where it is given.
+        let root = args.root_forecast.load()?;
+        let report = eval::world::evaluate_world(model.as_ref(), &args.data, &actions, root.learned())?;
         return print_report(&report, args.json, |r| r.table(args.markdown));
     }
     let report = eval::evaluate_on(model.as_ref(), &args.data, args.protocol, &actions, scored)?;

@@ -32,12 +32,15 @@ pub struct EvalEstimatorsArgs {
 pub fn run(args: EvalEstimatorsArgs) -> Result<()> {
     let models = args.weights.iter().map(|w| load_backend(w, BackendKind::Cpu, None)).collect::<Result<Vec<_>>>()?;
     let models: Vec<&dyn Backend> = models.iter().map(|m| m.as_ref()).collect();
+    // Every model's table has a row for the root held and for constant velocity whatever the
+    // choice; the learned map's where it is given.
     let root = args.root_forecast.load()?;
+    let root = root.learned();
     let mut reports = Vec::new();
     for path in &args.fixtures {
         let (frames, units) = load_fixture(path)?;
         let name = path.file_stem().map_or("fixture".into(), |s| s.to_string_lossy().into_owned());
-        let report = evaluate_fixture(&models, &name, &frames, units == "m", root.as_ref())?;
+        let report = evaluate_fixture(&models, &name, &frames, units == "m", root)?;
         // Tables as each fixture is scored; JSON once, as one array.
         if !args.json {
             print!("{}", report.table(args.markdown));

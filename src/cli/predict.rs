@@ -37,7 +37,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
         std::fs::read(&args.input).with_context(|| format!("reading {}", args.input))?
     };
     let root = args.root_forecast.load()?;
-    let prepared = prepare_with(read_json(&body)?, model.config(), usize::MAX, root.as_ref())?;
+    let prepared = prepare_with(read_json(&body)?, model.config(), usize::MAX, &root)?;
     let response = forecast(model.as_ref(), &prepared)?;
     println!("{}", serde_json::to_string(&response)?);
     Ok(())

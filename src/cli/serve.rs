@@ -138,7 +138,7 @@ impl ServeArgs {
             session_idle_timeout: self.session_idle_s,
             session_max_fps: self.session_max_fps,
             demo: None,
-            root_forecast: self.root_forecast.load()?.map(Arc::new),
+            root_forecast: Arc::new(self.root_forecast.load()?),
         };
         opts.validate()?;
         Ok(opts)

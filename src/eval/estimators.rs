@@ -9,9 +9,9 @@
 //!   window goes through the server's own world-frame path ([`crate::forecast::prepare_with`]
 //!   and [`crate::forecast::forecast`], what `POST /predict` answers): canonicalised from
 //!   pelvis, hips and spine, its bones set to the reference lengths, forecast, given back its
-//!   own bone lengths and placed with the root held at the last observed frame (the same
-//!   request with its fitted velocity set to zero), moved at constant velocity, or by the
-//!   learned root forecast.
+//!   own bone lengths and placed with each root forecast the server can be given
+//!   ([`RootForecast`]): held at the last observed frame, moved at constant velocity, or by
+//!   the learned map.
 //! - **The 22-joint model** cannot take H36M-17 frames (the server answers
 //!   `layout_needs_model`), so each window is made into 32 joints the way the prototype did
 //!   (`../shared/notes/real-input-prototype.md`): every frame canonicalised
@@ -29,7 +29,6 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::backend::Backend;
@@ -41,7 +40,7 @@ use crate::pose::canonical::{fit_root, RootPose};
 use crate::pose::layout::{Layout, H36M17_JOINTS};
 use crate::pose::learned_root::LearnedRoot;
 use crate::pose::retarget;
-use crate::pose::root::{extrapolate, fit_velocity, RootVelocity, ROOT_FIT_FRAMES};
+use crate::pose::root::{extrapolate, fit_velocity, RootForecast, ROOT_FIT_FRAMES};
 use crate::pose::{add, norm, sub, Point};
 
 /// Horizons scored, in model frames (40 ms).
@@ -215,18 +214,13 @@ fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) 
         "horizon_ms": max_h * 40,
         "output_fps": 25,
     });
-    let prepare = |root: Option<&LearnedRoot>| -> Result<Prepared> {
+    let prepare = |root: &RootForecast| -> Result<Prepared> {
         let req: ForecastRequest = serde_json::from_value(request.clone()).context("the fixture's request")?;
         prepare_with(req, c, seq.ends.len(), root).map_err(|e| anyhow::anyhow!("{}: {e}", seq.name))
     };
-    let constant = prepare(None)?;
-    let mut held = constant.clone();
-    for s in &mut held.sequences {
-        let world = s.restore.as_mut().and_then(|r| r.world.as_mut()).context("a world-frame request without its root")?;
-        world.velocity = RootVelocity { linear: Vector3::zeros(), angular: Vector3::zeros() };
-        world.learned = None;
-    }
-    let learned = root.filter(|r| r.fits_model(c)).map(|r| prepare(Some(r))).transpose()?;
+    let held = prepare(&RootForecast::Held)?;
+    let constant = prepare(&RootForecast::ConstantVelocity)?;
+    let learned = root.filter(|r| r.fits_model(c)).map(|r| prepare(&RootForecast::Learned(r.clone()))).transpose()?;
     let mut methods = Vec::new();
     let mut rows = Vec::new();
     for (method, prepared) in METHODS_17.iter().zip([Some(&held), Some(&constant), learned.as_ref()]) {

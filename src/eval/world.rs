@@ -24,6 +24,7 @@ use crate::data::root_motion::{load_world_sequence, WorldSequence};
 use crate::data::skeleton::JOINTS;
 use crate::forecast::{self, Coordinates, ForecastRequest, Frame};
 use crate::pose::learned_root::LearnedRoot;
+use crate::pose::root::RootForecast;
 use crate::pose::{norm, sub, Point};
 
 /// The rows of the world-frame table, in order; the learned rows only with a learned root
@@ -106,15 +107,15 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
             ..Default::default()
         };
         let bad = |e: forecast::RequestError| EvalError::Nothing(format!("{action}: {e}"));
-        let world_out = |root| -> Result<_, EvalError> {
+        let world_out = |root: &RootForecast| -> Result<_, EvalError> {
             let out = forecast::forecast(model, &forecast::prepare_with(world_req(), c, usize::MAX, root).map_err(bad)?)?;
             match (out.sequences, out.roots) {
                 (Some(seqs), Some(roots)) => Ok((seqs, roots)),
                 _ => Err(EvalError::Nothing(format!("{action}: the world-frame forecast has no sequences or roots"))),
             }
         };
-        let (constant_seqs, constant_roots) = world_out(None)?;
-        let learned = root.map(|r| world_out(Some(r))).transpose()?;
+        let (constant_seqs, constant_roots) = world_out(&RootForecast::ConstantVelocity)?;
+        let learned = root.map(|r| world_out(&RootForecast::Learned(r.clone()))).transpose()?;
         let root_out = forecast::forecast(model, &forecast::prepare(root_req, c, usize::MAX).map_err(bad)?)?;
         let Some(canon_seqs) = root_out.sequences else {
             return Err(EvalError::Nothing(format!("{action}: the forecast has no sequences")));

@@ -1,5 +1,6 @@
-//! The forecast of the root's own motion, for world-frame requests: constant linear and
-//! angular velocity.
+//! The forecast of the root's own motion, for world-frame requests: [`RootForecast`] chooses
+//! it (`--root-forecast`): held, constant linear and angular velocity (here), or the learned
+//! map of [`super::learned_root`].
 //!
 //! The velocities are a least-squares fit over the last [`ROOT_FIT_FRAMES`] model frames
 //! (120 ms at 25 fps), anchored at the last observed placement: with `tau_k` the time of frame
@@ -13,6 +14,56 @@
 use nalgebra::{Rotation3, Vector3};
 
 use super::canonical::RootPose;
+use super::learned_root::LearnedRoot;
+use crate::config::ModelConfig;
+
+/// How world-frame requests forecast the root's own motion (`--root-forecast`).
+#[derive(Clone, Debug, Default)]
+pub enum RootForecast {
+    /// The root stays where it was in the last observed frame: the one to choose where the
+    /// input's root jitters and the person mostly stays put (pose-estimator output of someone
+    /// in place: the README's real pose-estimator table).
+    Held,
+    /// Constant linear and angular velocity, fitted as the module docs say.
+    #[default]
+    ConstantVelocity,
+    /// The learned map where it fits the model's clock and horizon, constant velocity
+    /// otherwise.
+    Learned(LearnedRoot),
+}
+
+impl RootForecast {
+    /// The learned map, where that is the choice.
+    pub fn learned(&self) -> Option<&LearnedRoot> {
+        match self {
+            RootForecast::Learned(r) => Some(r),
+            _ => None,
+        }
+    }
+
+    /// What a world-frame request of a model of `config` gets: `held`, `constant-velocity`, or
+    /// `learned` (only where the map fits the model).
+    pub fn kind_for(&self, config: &ModelConfig) -> &'static str {
+        match self {
+            RootForecast::Held => "held",
+            RootForecast::Learned(r) if r.fits_model(config) => "learned",
+            _ => "constant-velocity",
+        }
+    }
+
+    /// The root's velocities for the forecast from its observed placements: zero when held.
+    pub fn velocity(&self, poses: &[RootPose], times: &[f64]) -> RootVelocity {
+        match self {
+            RootForecast::Held => RootVelocity::ZERO,
+            _ => fit_velocity(poses, times, ROOT_FIT_FRAMES),
+        }
+    }
+
+    /// The learned map's placements, one per model frame, where it is the choice and fits.
+    pub fn learned_path(&self, poses: &[RootPose], config: &ModelConfig) -> Option<Vec<RootPose>> {
+        self.learned().filter(|r| r.fits_model(config)).and_then(|r| r.forecast(poses))
+    }
+}
 
 /// Model frames the velocity fit spans (the last one included).
 pub const ROOT_FIT_FRAMES: usize = 4;
@@ -22,6 +73,11 @@ pub const ROOT_FIT_FRAMES: usize = 4;
 pub struct RootVelocity {
     pub linear: Vector3<f64>,
     pub angular: Vector3<f64>,
+}
+
+impl RootVelocity {
+    /// A root that stays where it is.
+    pub const ZERO: RootVelocity = RootVelocity { linear: Vector3::new(0.0, 0.0, 0.0), angular: Vector3::new(0.0, 0.0, 0.0) };
 }
 
 /// Fit the velocities over the last `frames` placements (`times` in ms, increasing).

@@ -62,7 +62,7 @@ impl FromRequest<Arc<AppState>> for ForecastBody {
         let (model, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
             let request: ForecastRequest = forecast::read_json(&body)?;
             let model = s.models.pick(&request)?.clone();
-            let prepared = forecast::prepare_with(request, &model.config, s.opts.max_sequences, s.opts.root_forecast.as_deref())?;
+            let prepared = forecast::prepare_with(request, &model.config, s.opts.max_sequences, &s.opts.root_forecast)?;
             Ok((model, prepared))
         })
         .await??;

@@ -93,12 +93,14 @@ fn describe(st: &AppState, model: &Model) -> Value {
     })
 }
 
-/// How this model's world-frame requests forecast the root: the server's learned map where it
-/// fits the model, constant velocity otherwise (`forecast::prepare_with` decides the same way).
+/// How this model's world-frame requests forecast the root: held, constant velocity, or the
+/// server's learned map where it fits the model (`RootForecast::kind_for`, which
+/// `forecast::prepare_with` follows).
 fn root_forecast(st: &AppState, m: &ModelConfig) -> Value {
-    match st.opts.root_forecast.as_deref().filter(|r| r.fits_model(m)) {
-        Some(r) => json!({ "kind": "learned", "steps": r.steps, "fps": r.fps }),
-        None => json!({ "kind": "constant-velocity" }),
+    let root = st.opts.root_forecast.as_ref();
+    match (root.kind_for(m), root.learned()) {
+        ("learned", Some(r)) => json!({ "kind": "learned", "steps": r.steps, "fps": r.fps }),
+        (kind, _) => json!({ "kind": kind }),
     }
 }
 

@@ -381,9 +381,9 @@ pub fn document(models: &[&ModelConfig], opts: &ServerOptions) -> Value {
                     "root_forecast": {
                         "type": "object",
                         "required": ["kind"],
-                        "description": "How world-frame requests forecast the root's own motion: the learned map (`serve --root-forecast`) where it fits the model, else constant velocity.",
+                        "description": "How world-frame requests forecast the root's own motion (`serve --root-forecast`): held at the last observed frame, constant velocity, or the learned map where it fits the model (else constant velocity).",
                         "properties": {
-                            "kind": { "type": "string", "enum": ["learned", "constant-velocity"] },
+                            "kind": { "type": "string", "enum": ["learned", "constant-velocity", "held"] },
                             "steps": { "type": "integer", "description": "Model frames the learned map forecasts." },
                             "fps": { "type": "integer" }
                         }

@@ -14,7 +14,7 @@ use std::time::Duration;
 use axum::http::HeaderValue;
 
 use super::demo;
-use crate::pose::learned_root::LearnedRoot;
+use crate::pose::root::RootForecast;
 
 #[derive(Clone, Debug)]
 pub struct ServerOptions {
@@ -48,9 +48,9 @@ pub struct ServerOptions {
     pub session_max_fps: f64,
     /// The windows the live page replays (`--demo-data`).
     pub demo: Option<Arc<demo::DemoSet>>,
-    /// The learned root forecast for world-frame requests (`--root-forecast`); constant
-    /// velocity when `None` or where it does not fit a model.
-    pub root_forecast: Option<Arc<LearnedRoot>>,
+    /// How world-frame requests forecast the root (`--root-forecast`): held, constant
+    /// velocity (the default), or the learned map where it fits a model.
+    pub root_forecast: Arc<RootForecast>,
 }
 
 impl Default for ServerOptions {
@@ -71,7 +71,7 @@ impl Default for ServerOptions {
             session_idle_timeout: Duration::from_secs(60),
             session_max_fps: 250.0,
             demo: None,
-            root_forecast: None,
+            root_forecast: Arc::new(RootForecast::ConstantVelocity),
         }
     }
 }

@@ -698,7 +698,7 @@ impl Session {
     /// Put `request` into its model's shared batcher; its answer goes to the outbox.
     fn start(&mut self, t_ms: f64, request: ForecastRequest) {
         let incoming = self.model.batcher.incoming();
-        let prepared = match forecast::prepare_with(request, &self.model.config, 1, self.st.opts.root_forecast.as_deref()) {
+        let prepared = match forecast::prepare_with(request, &self.model.config, 1, &self.st.opts.root_forecast) {
             Ok(p) => p,
             Err(e) => return self.send_error(StreamError::Request(e), Some(t_ms)),
         };

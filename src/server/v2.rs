@@ -254,7 +254,7 @@ impl InferBody {
         let (id, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
             let req: InferRequest = forecast::read_json(&body)?;
             let id = req.id.clone();
-            let prepared = forecast::prepare_with(to_forecast_request(req)?, &m.config, max_sequences, root.as_deref())?;
+            let prepared = forecast::prepare_with(to_forecast_request(req)?, &m.config, max_sequences, &root)?;
             Ok((id, prepared))
         })
         .await??;
