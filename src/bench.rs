@@ -27,7 +27,7 @@ pub struct RequestPhases {
 }
 
 /// Time a request body end to end on `model` for about `seconds` (after a short warm-up), its
-/// world-frame sequences' root forecast by `root` as the server's (`None`: constant velocity).
+/// world-frame sequences' root forecast by `root`, as the server's `--root-forecast` chooses it.
 pub fn bench_request(model: &dyn Backend, body: &[u8], seconds: f64, root: &RootForecast) -> Result<RequestPhases> {
     use crate::forecast::{prepare_with, ForecastRequest};
     let c = model.config();

@@ -39,12 +39,14 @@ use crate::pose::axes::{Axes, Units, Up};
 use crate::pose::canonical::{fit_root, RootPose};
 use crate::pose::layout::{Layout, H36M17_JOINTS};
 use crate::pose::learned_root::LearnedRoot;
-use crate::pose::retarget;
+use crate::pose::retarget::{self, Bone};
 use crate::pose::root::{extrapolate, fit_velocity, RootForecast, ROOT_FIT_FRAMES};
 use crate::pose::{add, norm, sub, Point};
 
-/// Horizons scored, in model frames (40 ms).
+/// Horizons scored, in model frames (40 ms), shortest first.
 pub const HORIZON_FRAMES: [usize; 2] = [5, 10];
+/// The longest of them: how far past a window the sequence must go.
+const LONGEST: usize = HORIZON_FRAMES[HORIZON_FRAMES.len() - 1];
 
 /// The 22-joint model's rows, in order; the learned one only with a learned root forecast.
 pub const METHODS_22: [&str; 4] = [
@@ -127,6 +129,8 @@ fn mpjpe(a: &[Point], b: &[Point]) -> f64 {
 /// One fixture in posecast's axes and mm, with the windows every model scores.
 struct Sequence<'a> {
     name: &'a str,
+    /// H36M-17's bones (retargeting, and the thigh that scales unknown units).
+    bones: Vec<Bone>,
     /// Every frame, 17 joints, posecast's axes (y up), mm.
     world: Vec<Vec<Point>>,
     /// The last observed frame of each window.
@@ -142,12 +146,14 @@ pub fn evaluate_fixture(
     metres: bool,
     root: Option<&LearnedRoot>,
 ) -> Result<FixtureReport> {
-    let max_h = *HORIZON_FRAMES.iter().max().unwrap_or(&10);
+    if models.is_empty() {
+        bail!("no model to score");
+    }
     let mut n_in = 0;
     for (i, m) in models.iter().enumerate() {
         let c = m.config();
-        if c.output_n < max_h {
-            bail!("model {} forecasts {} frames; this needs {max_h}", c.name, c.output_n);
+        if c.output_n < LONGEST {
+            bail!("model {} forecasts {} frames; this needs {LONGEST}", c.name, c.output_n);
         }
         if c.fps != 25 {
             bail!("model {} runs at {} fps; the fixtures are taken as 25 fps", c.name, c.fps);
@@ -160,9 +166,6 @@ pub fn evaluate_fixture(
         }
         n_in = n_in.max(c.input_n);
     }
-    if models.is_empty() {
-        bail!("no model to score");
-    }
     let bones = retarget::bones(Layout::H36m17).context("H36M-17 bones")?;
     let axes = Axes { units: Units::Millimetres, up: Up::MinusY };
     let converted: Vec<Vec<Point>> = frames.iter().map(|f| f.iter().map(|p| axes.to_posecast(*p)).collect()).collect();
@@ -170,11 +173,11 @@ pub fn evaluate_fixture(
     let thigh = retarget::median_lengths(&converted, &bones)[1];
     let mm_per_unit = if metres { 1000.0 } else { bones[1].length / thigh };
     let world: Vec<Vec<Point>> = converted.iter().map(|f| f.iter().map(|p| p.map(|v| v * mm_per_unit)).collect()).collect();
-    let ends: Vec<usize> = (n_in - 1..world.len().saturating_sub(max_h)).collect();
+    let ends: Vec<usize> = (n_in - 1..world.len().saturating_sub(LONGEST)).collect();
     if ends.is_empty() {
-        bail!("{name}: {} frames are too few for a window of {n_in} and {max_h} ahead", world.len());
+        bail!("{name}: {} frames are too few for a window of {n_in} and {LONGEST} ahead", world.len());
     }
-    let seq = Sequence { name, world, ends };
+    let seq = Sequence { name, bones, world, ends };
     let mut methods = Vec::new();
     let mut rows = Vec::new();
     for model in models {
@@ -203,7 +206,6 @@ pub fn evaluate_fixture(
 fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
     let c = model.config();
     let n_in = c.input_n;
-    let max_h = *HORIZON_FRAMES.iter().max().unwrap_or(&10);
     let sequences: Vec<Vec<Vec<f64>>> =
         seq.ends.iter().map(|&e| seq.world[e + 1 - n_in..=e].iter().map(|f| f.iter().flatten().copied().collect()).collect()).collect();
     let request = serde_json::json!({
@@ -211,7 +213,7 @@ fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) 
         "layout": Layout::H36m17.name(),
         "coordinates": {"frame": "world", "units": "mm", "up": "+y"},
         "fps": 25,
-        "horizon_ms": max_h * 40,
+        "horizon_ms": LONGEST * 40,
         "output_fps": 25,
     });
     let prepare = |root: &RootForecast| -> Result<Prepared> {
@@ -249,10 +251,9 @@ fn rows_22(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> R
     let c = model.config();
     let root = root.filter(|r| r.fits_model(c));
     let (n_in, t_len) = (c.input_n, c.seq_len());
-    let (name, world) = (seq.name, &seq.world);
-    let bones = retarget::bones(Layout::H36m17).context("H36M-17 bones")?;
+    let (name, world, bones) = (seq.name, &seq.world, &seq.bones);
     let rest = rest_pose();
-    let reference = retarget::reference_lengths(&bones);
+    let reference = retarget::reference_lengths(bones);
     struct Window {
         poses: Vec<RootPose>,
         own: Vec<f64>,
@@ -269,8 +270,8 @@ fn rows_22(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> R
             canon.push(f.iter().map(|p| pose.to_root(*p)).collect::<Vec<Point>>());
             poses.push(pose);
         }
-        let own = retarget::median_lengths(&canon, &bones);
-        let full: Vec<Vec<Point>> = canon.iter().map(|f| to_32(&retarget::with_lengths(f, &bones, &reference), &rest)).collect();
+        let own = retarget::median_lengths(&canon, bones);
+        let full: Vec<Vec<Point>> = canon.iter().map(|f| to_32(&retarget::with_lengths(f, bones, &reference), &rest)).collect();
         let mut block = vec![0f32; c.nodes * n_in];
         for (t, f) in full.iter().enumerate() {
             for node in 0..c.nodes {
@@ -280,7 +281,7 @@ fn rows_22(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> R
         input.extend(block);
         // The round trip: the last frame to the reference bones and back, no model.
         let last = &canon[n_in - 1];
-        let back = retarget::with_lengths(&retarget::with_lengths(last, &bones, &reference), &bones, &own);
+        let back = retarget::with_lengths(&retarget::with_lengths(last, bones, &reference), bones, &own);
         let placed: Vec<Point> = back.iter().map(|p| poses[n_in - 1].to_world(*p)).collect();
         round_trip += mpjpe(&placed, &obs[n_in - 1]);
         windows.push(Window { poses, own });
@@ -303,7 +304,7 @@ fn rows_22(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> R
                 canon32[PREDICTED_JOINTS[node]] = [0, 1, 2].map(|a| pred[chunk[a] * t_len + frame] as f64);
             }
             let f17: Vec<Point> = H36M17_JOINTS.iter().map(|&j| canon32[j]).collect();
-            let own = retarget::scaled(&f17, &bones, &retarget::ratios(&bones, &w.own));
+            let own = retarget::scaled(&f17, bones, &retarget::ratios(bones, &w.own));
             let held: Vec<Point> = own.iter().map(|p| last_pose.to_world(*p)).collect();
             let moved_pose = extrapolate(&last_pose, &velocity, h as f64 * 40.0);
             let moved: Vec<Point> = own.iter().map(|p| moved_pose.to_world(*p)).collect();

@@ -41,12 +41,18 @@ impl RootForecast {
         }
     }
 
+    /// The learned map, where that is the choice and it fits the model's clock and horizon:
+    /// what a world-frame request of a model of `config` is placed by.
+    pub fn learned_for(&self, config: &ModelConfig) -> Option<&LearnedRoot> {
+        self.learned().filter(|r| r.fits_model(config))
+    }
+
     /// What a world-frame request of a model of `config` gets: `held`, `constant-velocity`, or
     /// `learned` (only where the map fits the model).
     pub fn kind_for(&self, config: &ModelConfig) -> &'static str {
         match self {
             RootForecast::Held => "held",
-            RootForecast::Learned(r) if r.fits_model(config) => "learned",
+            _ if self.learned_for(config).is_some() => "learned",
             _ => "constant-velocity",
         }
     }
@@ -61,7 +67,7 @@ impl RootForecast {
 
     /// The learned map's placements, one per model frame, where it is the choice and fits.
     pub fn learned_path(&self, poses: &[RootPose], config: &ModelConfig) -> Option<Vec<RootPose>> {
-        self.learned().filter(|r| r.fits_model(config)).and_then(|r| r.forecast(poses))
+        self.learned_for(config).and_then(|r| r.forecast(poses))
     }
 }
 

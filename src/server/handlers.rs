@@ -94,13 +94,13 @@ fn describe(st: &AppState, model: &Model) -> Value {
 }
 
 /// How this model's world-frame requests forecast the root: held, constant velocity, or the
-/// server's learned map where it fits the model (`RootForecast::kind_for`, which
-/// `forecast::prepare_with` follows).
+/// server's learned map where it fits the model (`RootForecast::kind_for` and `learned_for`,
+/// which `forecast::prepare_with` follows).
 fn root_forecast(st: &AppState, m: &ModelConfig) -> Value {
     let root = st.opts.root_forecast.as_ref();
-    match (root.kind_for(m), root.learned()) {
-        ("learned", Some(r)) => json!({ "kind": "learned", "steps": r.steps, "fps": r.fps }),
-        (kind, _) => json!({ "kind": kind }),
+    match root.learned_for(m) {
+        Some(r) => json!({ "kind": root.kind_for(m), "steps": r.steps, "fps": r.fps }),
+        None => json!({ "kind": root.kind_for(m) }),
     }
 }
 
