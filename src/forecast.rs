@@ -6,8 +6,9 @@
 //! - today's request (only `frames`/`sequences` and `horizon_ms`, no `null`): root-frame
 //!   millimetres at 25 fps, read as they are; its numbers never change.
 //! - the extended request (any of `layout`, `coordinates`, `fps`, `timestamps_ms`,
-//!   `output_fps`, `model`, or a `null` joint): each sequence goes through [`crate::pose`]:
-//!   `null` joints filled over time, the caller's units and axes to posecast's, resampled to the
+//!   `output_fps`, `model`, a `smoothing_ms` above 0, or a `null` joint): each sequence goes
+//!   through [`crate::pose`]: `null` joints filled over time, smoothed over time where asked
+//!   ([`crate::pose::smooth`]), the caller's units and axes to posecast's, resampled to the
 //!   model's clock, and for `"frame": "world"` canonicalised (root placement fitted to the
 //!   hips and spine) and retargeted to the reference bones. [`Restore`] keeps what the response
 //!   needs to undo it: the caller's bone lengths, the root's placement and its forecast (as
@@ -33,6 +34,7 @@ use crate::pose::canonical::{fit_root, fit_root_at_pelvis, RootPose};
 use crate::pose::resample::{self, TimingError};
 use crate::pose::retarget::{self, Bone};
 use crate::pose::root::{self as root_motion, RootForecast, RootVelocity};
+use crate::pose::smooth;
 use crate::pose::Point;
 
 use crate::backend::{Backend, BackendError};
@@ -64,6 +66,10 @@ pub struct ForecastRequest {
     pub output_fps: Option<u32>,
     /// The model that must answer (its name, as `/v1/models` lists it).
     pub model: Option<String>,
+    /// Smooth the observed frames over time first: the standard deviation (ms) of the
+    /// Gaussian-weighted local linear fit of [`crate::pose::smooth`]; 0 for none. Absent: the
+    /// server's default (`serve --smoothing-ms`, itself 0 unless set).
+    pub smoothing_ms: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -142,6 +148,8 @@ pub enum RequestError {
     FpsAndTimestamps,
     #[error("fps {0}: must be a finite number above 0 and at most 1000")]
     Fps(f64),
+    #[error("smoothing_ms {0}: must be a finite number from 0 (no smoothing) to {max}", max = smooth::MAX_SIGMA_MS)]
+    Smoothing(f64),
     #[error("output_fps {found}: must be 1 to 1000 and give at least one frame within horizon_ms {horizon_ms}")]
     OutputFps { found: u32, horizon_ms: u32 },
     #[error("sequence {sequence}: {found} timestamps for {frames} frames")]
@@ -192,6 +200,7 @@ impl RequestError {
             RequestError::LayoutNeedsModel { .. } => "layout_needs_model",
             RequestError::UnknownModel { .. } => "unknown_model",
             RequestError::FpsAndTimestamps | RequestError::Fps(_) => "bad_fps",
+            RequestError::Smoothing(_) => "bad_smoothing",
             RequestError::OutputFps { .. } => "bad_output_fps",
             RequestError::TimestampCount { .. } | RequestError::Timestamps { .. } => "bad_timestamps",
             RequestError::ShortHistory { .. } => "too_short_history",
@@ -330,6 +339,8 @@ pub fn read_json<T: serde::de::DeserializeOwned>(body: &[u8]) -> Result<T, Reque
 pub struct RequestOptions {
     pub horizon_frames: usize,
     pub output_fps: u32,
+    /// The smoothing's standard deviation, ms (0: none).
+    pub smoothing_ms: f64,
     /// The response's times, ms after the last observed frame.
     pub output_times_ms: Vec<f64>,
 }
@@ -363,6 +374,10 @@ pub fn check_options(req: &ForecastRequest, config: &ModelConfig) -> Result<Requ
             return Err(RequestError::Fps(fps));
         }
     }
+    let smoothing_ms = req.smoothing_ms.unwrap_or(0.0);
+    if !(smoothing_ms.is_finite() && (0.0..=smooth::MAX_SIGMA_MS).contains(&smoothing_ms)) {
+        return Err(RequestError::Smoothing(smoothing_ms));
+    }
     let output_fps = req.output_fps.unwrap_or(config.fps);
     if output_fps == 0 || output_fps > 1000 {
         return Err(RequestError::OutputFps { found: output_fps, horizon_ms });
@@ -372,7 +387,7 @@ pub fn check_options(req: &ForecastRequest, config: &ModelConfig) -> Result<Requ
     if output_times_ms.is_empty() {
         return Err(RequestError::OutputFps { found: output_fps, horizon_ms });
     }
-    Ok(RequestOptions { horizon_frames, output_fps, output_times_ms })
+    Ok(RequestOptions { horizon_frames, output_fps, smoothing_ms, output_times_ms })
 }
 
 /// Whether the model serves frames of `layout` (Ok) or not (`layout_needs_model`, naming the
@@ -418,7 +433,8 @@ pub fn prepare_with(
         || req.fps.is_some()
         || req.timestamps_ms.is_some()
         || req.output_fps.is_some()
-        || req.model.is_some();
+        || req.model.is_some()
+        || req.smoothing_ms.is_some_and(|s| s != 0.0);
     if let Some(name) = &req.model {
         if *name != config.name {
             return Err(RequestError::UnknownModel { found: name.clone(), available: config.name.clone() });
@@ -436,7 +452,7 @@ pub fn prepare_with(
         return Err(RequestError::TooManySequences { found: seqs.len(), max: max_sequences });
     }
     let frame_ms = config.frame_ms();
-    let RequestOptions { horizon_frames, output_fps, output_times_ms } = check_options(&req, config)?;
+    let RequestOptions { horizon_frames, output_fps, smoothing_ms, output_times_ms } = check_options(&req, config)?;
     let coordinates = req.coordinates.unwrap_or_default();
     let n_in = config.input_n;
     let span_ms = (n_in - 1) as u32 * frame_ms;
@@ -473,7 +489,8 @@ pub fn prepare_with(
                 Some(t) => t.to_vec(),
                 None => resample::times_at_fps(frames.len(), req.fps.unwrap_or(config.fps as f64)),
             };
-            prepare_extended(si, layout, &points, &times, coordinates, config, root)?
+            let observed = Observed { sequence: si, layout, points: &points, times: &times };
+            prepare_extended(observed, coordinates, smoothing_ms, config, root)?
         } else {
             let observed = &points[points.len() - n_in..];
             let model_input = model_input(layout, observed, n_in, config)?;
@@ -580,17 +597,24 @@ impl From<Point> for JointValue {
     }
 }
 
-/// An extended request's sequence: fill, convert, resample, and for world frames canonicalise
-/// and retarget (see the module docs).
-fn prepare_extended(
-    si: usize,
+/// One sequence of an extended request as sent: its index, layout, joints and timestamps.
+struct Observed<'a> {
+    sequence: usize,
     layout: Layout,
-    points: &[JointFrame],
-    times: &[f64],
+    points: &'a [JointFrame],
+    times: &'a [f64],
+}
+
+/// An extended request's sequence: fill, smooth, convert, resample, and for world frames
+/// canonicalise and retarget (see the module docs).
+fn prepare_extended(
+    observed: Observed,
     coordinates: Coordinates,
+    smoothing_ms: f64,
     config: &ModelConfig,
     root: &RootForecast,
 ) -> Result<SequenceInput, RequestError> {
+    let Observed { sequence: si, layout, points, times } = observed;
     let n_in = config.input_n;
     let frame_ms = config.frame_ms() as f64;
     let span_ms = (n_in - 1) as f64 * frame_ms;
@@ -630,6 +654,12 @@ fn prepare_extended(
     })?;
     let last_t = times[times.len() - 1];
     let model_times: Vec<f64> = (0..n_in).map(|k| last_t - (n_in - 1 - k) as f64 * frame_ms).collect();
+    // Only the frames the resampling reads are smoothed: a few fits, whatever the frame count.
+    let filled = if smoothing_ms > 0.0 {
+        smooth::local_linear_at(&filled, times, smoothing_ms, &resample::frames_read(times, &model_times))
+    } else {
+        filled
+    };
     let observed = resample::sample(&filled, times, &model_times);
     let last_observed = observed[n_in - 1].clone();
     let (model_frames, world) = match coordinates.frame {

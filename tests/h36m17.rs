@@ -14,7 +14,7 @@ use posecast::backend::Backend;
 use posecast::config::ModelConfig;
 use posecast::data::h36m::load_sequence;
 use posecast::data::skeleton::{H36M17, H36M17_JOINTS, H36M17_PREDICTED_JOINTS};
-use posecast::eval::estimators::{evaluate_fixture, BASELINES, METHODS_17, METHODS_22};
+use posecast::eval::estimators::{evaluate_fixture, smoothed_suffix, BASELINES, METHODS_17, METHODS_22};
 use posecast::forecast::{check_layout, forecast, parse_request, served_layouts, ForecastResponse, Layout};
 use posecast::pose::canonical::fit_root;
 use posecast::server::ServerOptions;
@@ -345,15 +345,20 @@ fn mpjpe17(a: &[f64], b: &[f64]) -> f64 {
 /// camera axes, metres, 25 fps, the person carried at `v` m/ms without turning), window by
 /// window from POST /predict's answer: the root held (that answer moved back by the root's
 /// travel, exact where the fitted root moves at `v`), constant velocity (the answer),
-/// zero-velocity, constant velocity of every joint.
-fn estimator_rows_from_predict(m: &CpuBackend, camera: &Frames, v: Vector3<f64>) -> [[f64; 2]; 4] {
+/// zero-velocity, constant velocity of every joint. With `smoothing_ms` (0: none) each window
+/// is sent with as many frames before it as the fit reaches (3 sigma) and the sequence has.
+fn estimator_rows_from_predict(m: &CpuBackend, camera: &Frames, v: Vector3<f64>, smoothing_ms: f64) -> [[f64; 2]; 4] {
+    let context = (3.0 * smoothing_ms / 40.0).ceil() as usize;
     let ends: Vec<usize> = (9..camera.len() - 10).collect();
     let n = ends.len() as f64;
     let mm = |f: &[f64]| f.iter().map(|x| x * 1000.0).collect::<Vec<f64>>();
     let mut want = [[0.0; 2]; 4];
     for e in ends {
-        let req = json!({"frames": &camera[e - 9..=e], "layout": "h36m-17", "coordinates": {"frame": "world", "units": "m", "up": "-y"},
-            "fps": 25, "horizon_ms": 400, "output_fps": 25});
+        let mut req = json!({"frames": &camera[(e - 9).saturating_sub(context)..=e], "layout": "h36m-17",
+            "coordinates": {"frame": "world", "units": "m", "up": "-y"}, "fps": 25, "horizon_ms": 400, "output_fps": 25});
+        if smoothing_ms > 0.0 {
+            req["smoothing_ms"] = json!(smoothing_ms);
+        }
         let frames = to64(run(m, &req).frames.as_ref().unwrap());
         for (hi, h) in [5usize, 10].into_iter().enumerate() {
             let truth = mm(&camera[e + h]);
@@ -386,10 +391,10 @@ fn eval_estimators_scores_an_h36m17_model_as_post_predict_answers_and_beside_the
     let walking = carry(&walk);
     let still = carry(&vec![walk[0].clone(); 40]);
     for (name, camera) in [("walking", &walking), ("still", &still)] {
-        let report = evaluate_fixture(&[&m], name, &points(camera), true, None).unwrap();
+        let report = evaluate_fixture(&[&m], name, &points(camera), true, None, &[]).unwrap();
         assert_eq!(report.methods, [&METHODS_17[..2], &BASELINES[..]].concat());
         assert_eq!((report.frames, report.windows, report.mm_per_unit), (40, 21, 1000.0));
-        let want = estimator_rows_from_predict(&m, camera, v);
+        let want = estimator_rows_from_predict(&m, camera, v, 0.0);
         for (row, (got, want)) in report.rows.iter().zip(&want).enumerate() {
             // The held row's reference is exact only where the fitted root moves at `v`: a
             // still pose. A walking pose's fitted root also sways with the gait.
@@ -407,11 +412,39 @@ fn eval_estimators_scores_an_h36m17_model_as_post_predict_answers_and_beside_the
 
     // Beside the 22-joint model: its rows first, the same windows, the same H36M-17 rows.
     let m22 = CpuBackend::new(&ModelWeights::random(&ModelConfig::paper(10, 25), 22));
-    let alone = evaluate_fixture(&[&m], "walking", &points(&walking), true, None).unwrap();
-    let both = evaluate_fixture(&[&m22, &m], "walking", &points(&walking), true, None).unwrap();
+    let alone = evaluate_fixture(&[&m], "walking", &points(&walking), true, None, &[]).unwrap();
+    let both = evaluate_fixture(&[&m22, &m], "walking", &points(&walking), true, None, &[]).unwrap();
     assert_eq!(both.methods, [&METHODS_22[..3], &METHODS_17[..2], &BASELINES[..]].concat());
     assert_eq!(both.windows, 21);
     assert_eq!(&both.rows[3..], &alone.rows[..]);
-    let two = evaluate_fixture(&[&m, &m], "walking", &points(&walking), true, None).unwrap_err().to_string();
+    let two = evaluate_fixture(&[&m, &m], "walking", &points(&walking), true, None, &[]).unwrap_err().to_string();
     assert!(two.contains("one skeleton"), "{two}");
+
+    // `--smoothing-ms`: the H36M-17 rows again for each value, each what POST /predict answers
+    // with that `smoothing_ms` and the history its fit reaches; the other rows unchanged.
+    let smoothed = evaluate_fixture(&[&m22, &m], "walking", &points(&walking), true, None, &[40.0, 100.0]).unwrap();
+    let suffixed = |ms: f64| METHODS_17[..2].iter().map(|r| format!("{r}, {}", smoothed_suffix(ms))).collect::<Vec<String>>();
+    let names: Vec<String> = [&METHODS_22[..3], &METHODS_17[..2]].concat().iter().map(|r| r.to_string()).collect();
+    assert_eq!(smoothed.methods, [names, suffixed(40.0), suffixed(100.0), BASELINES.iter().map(|r| r.to_string()).collect()].concat());
+    assert_eq!((&smoothed.rows[..5], &smoothed.rows[9..]), (&both.rows[..5], &both.rows[5..]));
+    for (k, ms) in [40.0, 100.0].into_iter().enumerate() {
+        let want = estimator_rows_from_predict(&m, &walking, v, ms);
+        for (row, (got, want)) in smoothed.rows[5 + 2 * k..7 + 2 * k].iter().zip(&want).enumerate() {
+            let tolerance = if row == 0 { 0.01 * want[1] } else { 0.05 };
+            for (g, w) in got.iter().zip(want) {
+                assert!(
+                    (g - w).abs() < tolerance,
+                    "smoothing {ms} ms: {}: {got:?} mm, from POST /predict {want:?}",
+                    smoothed.methods[5 + 2 * k + row]
+                );
+            }
+        }
+        assert_ne!(smoothed.rows[5 + 2 * k], both.rows[3], "smoothing {ms} ms changed nothing");
+    }
+    for (bad, why) in [(&[0.0][..], "above 0"), (&[600.0][..], "at most 500")] {
+        let e = evaluate_fixture(&[&m], "walking", &points(&walking), true, None, bad).unwrap_err().to_string();
+        assert!(e.contains(why), "{e}");
+    }
+    let e = evaluate_fixture(&[&m22], "walking", &points(&walking), true, None, &[40.0]).unwrap_err().to_string();
+    assert!(e.contains("H36M-17"), "{e}");
 }

@@ -446,3 +446,106 @@ async fn a_server_answers_world_frame_requests_with_its_root_forecast() {
         }
     }
 }
+
+/// `frames` with a pose estimator's kind of jitter: every coordinate moved by up to
+/// `amplitude` mm, a fixed pseudo-random draw per frame and value (`seed`: reproducible).
+fn jittered(frames: &Frames, amplitude: f64, seed: u32) -> Frames {
+    let mut state = 0x9e37_79b9_u32 ^ seed;
+    frames
+        .iter()
+        .map(|f| {
+            f.iter()
+                .map(|v| {
+                    state ^= state << 13;
+                    state ^= state >> 17;
+                    state ^= state << 5;
+                    v + amplitude * (2.0 * (state as f64 / u32::MAX as f64) - 1.0)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// The mean joint distance (mm) between two forecasts, over joints and frames.
+fn forecast_gap(a: &[Vec<f32>], b: &[Vec<f32>]) -> f64 {
+    let frame_gap = |x: &[f32], y: &[f32]| {
+        x.chunks(3).zip(y.chunks(3)).map(|(p, q)| p.iter().zip(q).map(|(u, v)| ((u - v) as f64).powi(2)).sum::<f64>().sqrt()).sum::<f64>()
+            / (x.len() / 3) as f64
+    };
+    a.iter().zip(b).map(|(x, y)| frame_gap(x, y)).sum::<f64>() / a.len() as f64
+}
+
+/// `smoothing_ms`: jitter on a real S5 window (24 frames sent, so the fit has context before
+/// the model's 10) pulls the forecast away from the clean window's; with the frames smoothed
+/// it comes back nearer, over eight draws of the jitter. Measured with the shipped model
+/// (mean joint distance to the clean forecast, mm): 27.4 unsmoothed, 22.3 at 40 ms for up to
+/// 15 mm of jitter; 57.8 and 45.7 at 60 ms for up to 40 mm. A motion linear in time (a still
+/// pose carried across the room) passes through the smoothing exactly, so its forecast does
+/// not change; 0 is no smoothing; values out of range are clear errors.
+#[test]
+fn smoothing_brings_a_jittered_window_back_near_the_clean_forecast_and_keeps_linear_motion() {
+    let Some(window) = s5_walking(600, 24) else { return };
+    let m = model();
+    let clean = run(&m, json!({"frames": &window[14..]})).frames.unwrap();
+    for (amplitude, smoothing_ms, at_most) in [(15.0, 40, 0.9), (40.0, 60, 0.85)] {
+        let (mut raw, mut smoothed) = (0.0, 0.0);
+        for seed in 0..8 {
+            let noisy = jittered(&window, amplitude, seed);
+            raw += forecast_gap(&run(&m, json!({"frames": noisy})).frames.unwrap(), &clean) / 8.0;
+            smoothed += forecast_gap(&run(&m, json!({"frames": noisy, "smoothing_ms": smoothing_ms})).frames.unwrap(), &clean) / 8.0;
+        }
+        assert!(
+            smoothed < at_most * raw,
+            "jitter up to {amplitude} mm: {raw:.1} mm from the clean forecast unsmoothed, {smoothed:.1} mm smoothed at {smoothing_ms} ms"
+        );
+    }
+    // 0 is no smoothing: the same answer as without the field.
+    let noisy = jittered(&window, 15.0, 0);
+    assert_eq!(run(&m, json!({"frames": noisy, "smoothing_ms": 0})).frames, run(&m, json!({"frames": noisy})).frames);
+
+    // A still pose carried at 1.2 mm/ms along x and 0.3 along z, sent at 30 fps in the world
+    // frame: every joint moves linearly, so the smoothed frames are the frames.
+    let pose = &window[0];
+    let carried: Frames =
+        (0..16).map(|k| rigid(pose, &Matrix3::identity(), Vector3::new(1.2, 0.0, 0.3) * (1000.0 / 30.0 * k as f64), 1.0)).collect();
+    let req = json!({"frames": carried, "coordinates": {"frame": "world"}, "fps": 30});
+    let mut with = req.clone();
+    with["smoothing_ms"] = json!(60);
+    let (plain, smooth) = (run(&m, req), run(&m, with));
+    let plain: Frames = plain.frames.unwrap().iter().map(|f| f.iter().map(|v| *v as f64).collect()).collect();
+    let diff = max_diff(smooth.frames.as_ref().unwrap(), &plain);
+    assert!(diff < 1e-3, "a linear motion changed by smoothing: {diff} mm");
+
+    for bad in [json!(-5), json!(501), json!("40")] {
+        let (code, message) = err_code(&m, json!({"frames": &window[14..], "smoothing_ms": bad}));
+        if bad.is_string() {
+            assert_eq!(code, "invalid_request", "{message}");
+        } else {
+            assert_eq!(code, "bad_smoothing", "{message}");
+            assert!(message.contains(&format!("smoothing_ms {bad}")) && message.contains("500"), "{message}");
+        }
+    }
+}
+
+/// `serve --smoothing-ms`: requests that give no `smoothing_ms` are smoothed as if they gave
+/// the server's; one that gives its own (0 included) keeps it.
+#[tokio::test]
+async fn a_servers_smoothing_applies_to_requests_that_give_none() {
+    use common::TestServer;
+    use posecast::server::ServerOptions;
+    let Some(window) = s5_walking(600, 20) else { return };
+    let noisy = jittered(&window, 15.0, 0);
+    let m = model();
+    let server = TestServer::start(Box::new(model()), None, ServerOptions { smoothing_ms: 40.0, ..ServerOptions::default() }, true).await;
+    for (body, want) in [
+        (json!({"frames": noisy}), run(&m, json!({"frames": noisy, "smoothing_ms": 40}))),
+        (json!({"frames": noisy, "smoothing_ms": 0}), run(&m, json!({"frames": noisy}))),
+        (json!({"frames": noisy, "smoothing_ms": 80}), run(&m, json!({"frames": noisy, "smoothing_ms": 80}))),
+    ] {
+        let r = server.conn().await.post_json("/predict", &[], body.to_string()).await.unwrap();
+        assert_eq!(r.status, 200, "{}", r.text());
+        assert_eq!(r.text(), serde_json::to_string(&want).unwrap(), "{}", body["smoothing_ms"]);
+    }
+    server.stop().await;
+    assert_ne!(run(&m, json!({"frames": noisy})).frames, run(&m, json!({"frames": noisy, "smoothing_ms": 40})).frames);
+}

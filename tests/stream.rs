@@ -148,6 +148,46 @@ async fn a_session_forecasts_what_post_predict_answers_for_the_same_frames() {
     s.stop().await;
 }
 
+/// Smoothing (the config's `smoothing_ms`, else the server's `--smoothing-ms`): the session
+/// keeps as much history before the model's 360 ms as the fit reaches (3 sigma), says so in
+/// `history_ms`, and answers what `POST /predict` answers for every frame sent with the same
+/// smoothing; a config's 0 turns the server's off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_smoothed_session_keeps_the_history_the_fit_needs_and_answers_as_post_predict() {
+    let frames = walk(11, 36);
+    let times: Vec<f64> = (0..frames.len()).map(|k| 500.0 + k as f64 * 1000.0 / 30.0).collect();
+    for (server_ms, config, smoothing_ms) in
+        [(0.0, json!({ "smoothing_ms": 40 }), 40.0), (40.0, json!({}), 40.0), (40.0, json!({ "smoothing_ms": 0 }), 0.0)]
+    {
+        let s = TestServer::cpu(ServerOptions { smoothing_ms: server_ms, ..opts() }).await;
+        let mut ws = s.connect().await;
+        send(&mut ws, &config).await;
+        let ready = next_json(&mut ws).await;
+        assert_eq!(ready["ready"]["history_ms"].as_f64(), Some(360.0 + 3.0 * smoothing_ms), "{config}: {ready}");
+        // Forecasts from the 12th frame on (360 ms at 30 fps); compared from the 20th, where
+        // the 480 ms a smoothed session keeps are full and older frames have left it.
+        for k in 0..frames.len() {
+            send(&mut ws, &frame_msg(times[k], &frames[k])).await;
+            if k < 11 {
+                continue;
+            }
+            let got = next_json(&mut ws).await;
+            if k < 20 {
+                continue;
+            }
+            let body = json!({ "frames": frames[..=k], "timestamps_ms": times[..=k], "smoothing_ms": smoothing_ms });
+            let want = s.post(&body).await;
+            assert_close(&got["forecast"], &want, 1e-5, &format!("{config}, frame {k}"));
+            if smoothing_ms > 0.0 {
+                let unsmoothed = s.post(&json!({ "frames": frames[..=k], "timestamps_ms": times[..=k], "smoothing_ms": 0 })).await;
+                assert_ne!(want["frames"], unsmoothed["frames"], "smoothing changed nothing at frame {k}");
+            }
+        }
+        ws.close(None).await.unwrap();
+        s.stop().await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_nth_frame_and_on_request() {
     let s = TestServer::cpu(opts()).await;
@@ -198,6 +238,7 @@ async fn a_bad_message_gets_an_error_and_the_session_goes_on() {
         (json!({ "frames": [] }), "invalid_config"),
         (json!({ "horizon_ms": 50 }), "bad_horizon"),
         (json!({ "fps": -1 }), "bad_fps"),
+        (json!({ "smoothing_ms": 900 }), "bad_smoothing"),
         (json!({ "layout": "h36m-17" }), "layout_needs_model"),
         (json!({ "model": "other" }), "unknown_model"),
     ];

@@ -27,6 +27,10 @@ pub struct EvalEstimatorsArgs {
     json: bool,
     #[command(flatten)]
     root_forecast: RootForecastArg,
+    /// Also score an H36M-17 model with its input smoothed: its rows again for each value,
+    /// sent as the request's `smoothing_ms` (ms, above 0) with the history the fit reaches.
+    #[arg(long = "smoothing-ms", value_name = "MS")]
+    smoothing_ms: Vec<f64>,
 }
 
 pub fn run(args: EvalEstimatorsArgs) -> Result<()> {
@@ -40,7 +44,7 @@ pub fn run(args: EvalEstimatorsArgs) -> Result<()> {
     for path in &args.fixtures {
         let (frames, units) = load_fixture(path)?;
         let name = path.file_stem().map_or("fixture".into(), |s| s.to_string_lossy().into_owned());
-        let report = evaluate_fixture(&models, &name, &frames, units == "m", root)?;
+        let report = evaluate_fixture(&models, &name, &frames, units == "m", root, &args.smoothing_ms)?;
         // Tables as each fixture is scored; JSON once, as one array.
         if !args.json {
             print!("{}", report.table(args.markdown));

@@ -111,6 +111,11 @@ pub struct ServeArgs {
     demo_data: Option<PathBuf>,
     #[command(flatten)]
     root_forecast: RootForecastArg,
+    /// Smooth the observed frames of requests (and streams) that give no `smoothing_ms` of
+    /// their own: the standard deviation, in ms, of a Gaussian-weighted local linear fit over
+    /// time, for jittery pose-estimator input; 0 for none.
+    #[arg(long, env = "POSECAST_SMOOTHING_MS", default_value_t = 0.0, value_name = "MS")]
+    smoothing_ms: f64,
 }
 
 /// `--shutdown-timeout-s`: 0 (no drain) to a day. The other durations' ranges are the
@@ -139,6 +144,7 @@ impl ServeArgs {
             session_max_fps: self.session_max_fps,
             demo: None,
             root_forecast: Arc::new(self.root_forecast.load()?),
+            smoothing_ms: self.smoothing_ms,
         };
         opts.validate()?;
         Ok(opts)

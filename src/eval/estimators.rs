@@ -41,6 +41,7 @@ use crate::pose::layout::{Layout, H36M17_JOINTS};
 use crate::pose::learned_root::LearnedRoot;
 use crate::pose::retarget::{self, Bone};
 use crate::pose::root::{extrapolate, fit_velocity, RootForecast, ROOT_FIT_FRAMES};
+use crate::pose::smooth;
 use crate::pose::{add, norm, sub, Point};
 
 /// Horizons scored, in model frames (40 ms), shortest first.
@@ -74,7 +75,8 @@ pub struct FixtureReport {
     /// mm per unit of the file (1000 for metres; from the thigh for unknown scales).
     pub mm_per_unit: f64,
     /// The rows' names: each model's ([`METHODS_22`], [`METHODS_17`]; less the learned row
-    /// without a learned root forecast that fits it), in the order given, then [`BASELINES`].
+    /// without a learned root forecast that fits it), in the order given, an H36M-17 model's
+    /// again for each smoothing asked for (named with [`smoothed_suffix`]), then [`BASELINES`].
     pub methods: Vec<String>,
     /// Per method: MPJPE (mm, 17 joints) at 200 and 400 ms (the round trip: at 0 ms, twice).
     pub rows: Vec<Vec<f64>>,
@@ -145,9 +147,16 @@ pub fn evaluate_fixture(
     frames: &[Vec<Point>],
     metres: bool,
     root: Option<&LearnedRoot>,
+    smoothing_ms: &[f64],
 ) -> Result<FixtureReport> {
     if models.is_empty() {
         bail!("no model to score");
+    }
+    if let Some(s) = smoothing_ms.iter().find(|s| !(s.is_finite() && **s > 0.0 && **s <= smooth::MAX_SIGMA_MS)) {
+        bail!("smoothing {s} ms: each must be above 0 and at most {} ms", smooth::MAX_SIGMA_MS);
+    }
+    if !smoothing_ms.is_empty() && !models.iter().any(|m| m.config().skeleton == &H36M17) {
+        bail!("smoothed rows are an H36M-17 model's (the server's path); give one");
     }
     let mut n_in = 0;
     for (i, m) in models.iter().enumerate() {
@@ -181,9 +190,17 @@ pub fn evaluate_fixture(
     let mut methods = Vec::new();
     let mut rows = Vec::new();
     for model in models {
-        let (m, r) = if model.config().skeleton == &H36M17 { rows_h36m17(*model, &seq, root)? } else { rows_22(*model, &seq, root)? };
-        methods.extend(m);
-        rows.extend(r);
+        if model.config().skeleton != &H36M17 {
+            let (m, r) = rows_22(*model, &seq, root)?;
+            methods.extend(m);
+            rows.extend(r);
+            continue;
+        }
+        for sigma in std::iter::once(0.0).chain(smoothing_ms.iter().copied()) {
+            let (m, r) = rows_h36m17(*model, &seq, root, sigma)?;
+            methods.extend(m);
+            rows.extend(r);
+        }
     }
     let mut baselines = vec![vec![0.0; HORIZON_FRAMES.len()]; BASELINES.len()];
     for &e in &seq.ends {
@@ -201,14 +218,26 @@ pub fn evaluate_fixture(
     Ok(FixtureReport { name: name.to_string(), frames: seq.world.len(), windows: seq.ends.len(), mm_per_unit, methods, rows })
 }
 
+/// What an H36M-17 row's name gets for input smoothed at `smoothing_ms` (the request's field).
+pub fn smoothed_suffix(smoothing_ms: f64) -> String {
+    format!("input smoothed (smoothing_ms {smoothing_ms})")
+}
+
 /// An H36M-17 model's rows: every window as one world-frame request through the server's
-/// path, forecast three ways (root held, constant velocity, learned where it fits).
-fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
+/// path, forecast three ways (root held, constant velocity, learned where it fits), with the
+/// request's `smoothing_ms` (0: none; else the window sent with the history the fit reaches).
+fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>, smoothing_ms: f64) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
     let c = model.config();
     let n_in = c.input_n;
-    let sequences: Vec<Vec<Vec<f64>>> =
-        seq.ends.iter().map(|&e| seq.world[e + 1 - n_in..=e].iter().map(|f| f.iter().flatten().copied().collect()).collect()).collect();
-    let request = serde_json::json!({
+    // Smoothing's fit reaches CUTOFF_SIGMAS sigma back: send that much more history where the
+    // sequence has it, as a caller that keeps its frames would.
+    let context = (smooth::CUTOFF_SIGMAS * smoothing_ms / 40.0).ceil() as usize;
+    let sequences: Vec<Vec<Vec<f64>>> = seq
+        .ends
+        .iter()
+        .map(|&e| seq.world[(e + 1 - n_in).saturating_sub(context)..=e].iter().map(|f| f.iter().flatten().copied().collect()).collect())
+        .collect();
+    let mut request = serde_json::json!({
         "sequences": sequences,
         "layout": Layout::H36m17.name(),
         "coordinates": {"frame": "world", "units": "mm", "up": "+y"},
@@ -216,6 +245,9 @@ fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) 
         "horizon_ms": LONGEST * 40,
         "output_fps": 25,
     });
+    if smoothing_ms > 0.0 {
+        request["smoothing_ms"] = smoothing_ms.into();
+    }
     let prepare = |root: &RootForecast| -> Result<Prepared> {
         let req: ForecastRequest = serde_json::from_value(request.clone()).context("the fixture's request")?;
         prepare_with(req, c, seq.ends.len(), root).map_err(|e| anyhow::anyhow!("{}: {e}", seq.name))
@@ -240,7 +272,7 @@ fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>) 
             }
             row[hi] /= seq.ends.len() as f64;
         }
-        methods.push(method.to_string());
+        methods.push(if smoothing_ms > 0.0 { format!("{method}, {}", smoothed_suffix(smoothing_ms)) } else { method.to_string() });
         rows.push(row);
     }
     Ok((methods, rows))

@@ -18,6 +18,7 @@
 //!   skeleton's hips and spine (Kabsch), and the pose expressed in its root frame.
 //! - [`retarget`]: bone lengths to the reference skeleton's and back, bone by bone.
 //! - [`root`]: the forecast of the root's own motion (constant linear and angular velocity).
+//! - [`smooth`]: jittery frames smoothed over time (a Gaussian-weighted local linear fit).
 //!
 //! Everything here is plain f64 arithmetic on `[f64; 3]` points; 3x3 algebra (the SVD of the
 //! Kabsch fit, rotation logarithms) comes from `nalgebra`.
@@ -29,6 +30,7 @@ pub mod learned_root;
 pub mod resample;
 pub mod retarget;
 pub mod root;
+pub mod smooth;
 
 /// One joint's position, millimetres once converted.
 pub type Point = [f64; 3];

@@ -104,22 +104,36 @@ fn lerp(a: Point, b: Point, w: f64) -> Point {
     [a[0] + (b[0] - a[0]) * w, a[1] + (b[1] - a[1]) * w, a[2] + (b[2] - a[2]) * w]
 }
 
+/// For each time of `at` (increasing, each within `times`' range): the last observed frame at
+/// or before it, and the weight toward the next one unless the time falls on that frame.
+fn brackets<'a>(times: &'a [f64], at: &'a [f64]) -> impl Iterator<Item = (usize, Option<f64>)> + 'a {
+    let mut i = 0;
+    at.iter().map(move |&t| {
+        while i + 1 < times.len() && times[i + 1] <= t + TIME_EPS_MS {
+            i += 1;
+        }
+        if i + 1 >= times.len() || (t - times[i]).abs() <= TIME_EPS_MS {
+            return (i, None);
+        }
+        (i, Some(((t - times[i]) / (times[i + 1] - times[i])).clamp(0.0, 1.0)))
+    })
+}
+
 /// The frames at times `at` (each within `times`' range), linearly interpolated.
 pub fn sample(frames: &[Vec<Point>], times: &[f64], at: &[f64]) -> Vec<Vec<Point>> {
-    let mut i = 0;
-    at.iter()
-        .map(|&t| {
-            // The last observed frame at or before t (times are increasing, `at` too).
-            while i + 1 < times.len() && times[i + 1] <= t + TIME_EPS_MS {
-                i += 1;
-            }
-            if i + 1 >= times.len() || (t - times[i]).abs() <= TIME_EPS_MS {
-                return frames[i].clone();
-            }
-            let w = ((t - times[i]) / (times[i + 1] - times[i])).clamp(0.0, 1.0);
-            frames[i].iter().zip(&frames[i + 1]).map(|(a, b)| lerp(*a, *b, w)).collect()
+    brackets(times, at)
+        .map(|(i, w)| match w {
+            None => frames[i].clone(),
+            Some(w) => frames[i].iter().zip(&frames[i + 1]).map(|(a, b)| lerp(*a, *b, w)).collect(),
         })
         .collect()
+}
+
+/// The observed frames [`sample`] reads for times `at`, each once, in order.
+pub fn frames_read(times: &[f64], at: &[f64]) -> Vec<usize> {
+    let mut read: Vec<usize> = brackets(times, at).flat_map(|(i, w)| std::iter::once(i).chain(w.map(|_| i + 1))).collect();
+    read.dedup();
+    read
 }
 
 #[cfg(test)]
@@ -154,6 +168,9 @@ mod tests {
         }
         // A sample on an observed time is that frame, bit for bit.
         assert_eq!(out[2], frames[2]);
+        // It reads frames 0 (0 ms), 0 and 1 (15 ms), 2 (60 ms), 2 and 3 (80 ms), 3 (90 ms).
+        assert_eq!(frames_read(&times, &[0.0, 15.0, 60.0, 80.0, 90.0]), vec![0, 1, 2, 3]);
+        assert_eq!(frames_read(&times, &[15.0, 60.0]), vec![0, 1, 2]);
     }
 
     #[test]

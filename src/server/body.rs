@@ -60,7 +60,8 @@ impl FromRequest<Arc<AppState>> for ForecastBody {
         let incoming = st.models.incoming();
         let s = st.clone();
         let (model, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
-            let request: ForecastRequest = forecast::read_json(&body)?;
+            let mut request: ForecastRequest = forecast::read_json(&body)?;
+            request.smoothing_ms = s.opts.smoothing_for(request.smoothing_ms);
             let model = s.models.pick(&request)?.clone();
             let prepared = forecast::prepare_with(request, &model.config, s.opts.max_sequences, &s.opts.root_forecast)?;
             Ok((model, prepared))

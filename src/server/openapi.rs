@@ -157,7 +157,7 @@ pub fn document(models: &[&ModelConfig], opts: &ServerOptions) -> Value {
             "operationId": "stream",
             "summary": "A streaming session over WebSocket: a config, then one message per observed frame; forecasts come back as the history allows.",
             "description": format!(
-                "Upgrade with the WebSocket handshake (`Connection: Upgrade`, `Upgrade: websocket`, `Sec-WebSocket-Version: 13`, `Sec-WebSocket-Key`). The first message is the config, `{{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"every\": N | \"on_request\": true, \"name\"}}` (all optional, checked as on POST /predict, which also picks the session's model), answered `{{\"ready\": {{\"session\", ...}}}}` (the id to watch the session by, GET /v1/stream/watch/{{session}}); then `{{\"t_ms\": 1234.5, \"frame\": [...]}}` per frame, and `{{\"type\": \"forecast_now\"}}` to ask for one. Once the history covers the model's last {} ms, due frames are answered `{{\"t_ms\": ..., \"forecast\": <ForecastResponse>}}`; a bad message gets `{{\"error\": {{\"code\", \"message\"}}}}` and the session goes on. A slow reader gets only the newest forecast. At most {} sessions; messages up to {} bytes (larger closes with 1009); at most {} messages a second; idle sessions close after {} s. See the README's Streaming section.",
+                "Upgrade with the WebSocket handshake (`Connection: Upgrade`, `Upgrade: websocket`, `Sec-WebSocket-Version: 13`, `Sec-WebSocket-Key`). The first message is the config, `{{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"smoothing_ms\", \"every\": N | \"on_request\": true, \"name\"}}` (all optional, checked as on POST /predict, which also picks the session's model), answered `{{\"ready\": {{\"session\", ...}}}}` (the id to watch the session by, GET /v1/stream/watch/{{session}}); then `{{\"t_ms\": 1234.5, \"frame\": [...]}}` per frame, and `{{\"type\": \"forecast_now\"}}` to ask for one. Once the history covers the model's last {} ms, due frames are answered `{{\"t_ms\": ..., \"forecast\": <ForecastResponse>}}`; a bad message gets `{{\"error\": {{\"code\", \"message\"}}}}` and the session goes on. A slow reader gets only the newest forecast. At most {} sessions; messages up to {} bytes (larger closes with 1009); at most {} messages a second; idle sessions close after {} s. See the README's Streaming section.",
                 (model.input_n - 1) as u32 * frame_ms,
                 opts.max_sessions,
                 opts.max_body_bytes,
@@ -305,6 +305,10 @@ pub fn document(models: &[&ModelConfig], opts: &ServerOptions) -> Value {
                         "items": { "type": ["number", "array"] }
                     },
                     "output_fps": { "type": "integer", "minimum": 1, "maximum": 1000, "description": format!("The forecast's rate; default {}.", model.fps) },
+                    "smoothing_ms": {
+                        "type": "number", "minimum": 0, "maximum": crate::pose::smooth::MAX_SIGMA_MS,
+                        "description": format!("Smooth the observed frames over time before the forecast, for jittery pose-estimator input: the standard deviation (ms) of a Gaussian-weighted local linear fit at each frame's time; 0 for none. Default this server's ({} ms). Frames sent before the model's last {} ms give the fit context.", opts.smoothing_ms, model.frame_ms() * (model.input_n as u32 - 1))
+                    },
                     "model": { "type": "string", "description": format!("The model that must answer (as /v1/models names it: {listed}). Without it, the first model that takes the frames' layout and `horizon_ms` answers, else the first model.") }
                 },
                 "oneOf": [ { "required": ["frames"] }, { "required": ["sequences"] } ]

@@ -51,6 +51,9 @@ pub struct ServerOptions {
     /// How world-frame requests forecast the root (`--root-forecast`): held, constant
     /// velocity (the default), or the learned map where it fits a model.
     pub root_forecast: Arc<RootForecast>,
+    /// The smoothing of observed frames (ms, [`crate::pose::smooth`]) for requests that do not
+    /// give `smoothing_ms` (`--smoothing-ms`); 0: none.
+    pub smoothing_ms: f64,
 }
 
 impl Default for ServerOptions {
@@ -72,7 +75,16 @@ impl Default for ServerOptions {
             session_max_fps: 250.0,
             demo: None,
             root_forecast: Arc::new(RootForecast::ConstantVelocity),
+            smoothing_ms: 0.0,
         }
+    }
+}
+
+impl ServerOptions {
+    /// A request's `smoothing_ms`: its own where it gives one, else the server's default
+    /// (where that smooths at all).
+    pub fn smoothing_for(&self, asked: Option<f64>) -> Option<f64> {
+        asked.or((self.smoothing_ms > 0.0).then_some(self.smoothing_ms))
     }
 }
 
@@ -172,6 +184,9 @@ impl ServerOptions {
         if !(self.session_max_fps >= 1.0 && self.session_max_fps <= 10_000.0) {
             return fail("--session-max-fps must be 1 to 10000".into());
         }
+        if !(self.smoothing_ms.is_finite() && (0.0..=crate::pose::smooth::MAX_SIGMA_MS).contains(&self.smoothing_ms)) {
+            return fail(format!("--smoothing-ms must be 0 (none) to {}", crate::pose::smooth::MAX_SIGMA_MS));
+        }
         if self.api_key.as_deref().is_some_and(|k| k.is_empty() || HeaderValue::from_str(k).is_err()) {
             return fail("--api-key must be non-empty visible ASCII".into());
         }
@@ -212,6 +227,8 @@ mod tests {
             (ServerOptions { session_idle_timeout: Duration::ZERO, ..d() }, "--session-idle-s must be above 0 and at most 86400"),
             (ServerOptions { session_max_fps: f64::NAN, ..d() }, "--session-max-fps"),
             (ServerOptions { api_key: Some("two\nlines".into()), ..d() }, "--api-key"),
+            (ServerOptions { smoothing_ms: -1.0, ..d() }, "--smoothing-ms must be 0 (none) to 500"),
+            (ServerOptions { smoothing_ms: f64::INFINITY, ..d() }, "--smoothing-ms"),
         ];
         for (opts, flag) in cases {
             let message = refusal(opts);

@@ -4,9 +4,10 @@
 //! observed frame, and gets the current forecast back as its history allows:
 //!
 //! - **Config** (the first message): the fields of `POST /predict`'s request but the frames,
-//!   `{"model", "layout", "coordinates", "fps", "horizon_ms", "output_fps"}`, all optional,
-//!   plus `"every": N` (a forecast every Nth frame, default 1) or `"on_request": true` (only
-//!   when asked), and `"name"` for [`watch`](super::watch)ers to find the session by.
+//!   `{"model", "layout", "coordinates", "fps", "horizon_ms", "output_fps", "smoothing_ms"}`,
+//!   all optional, plus `"every": N` (a forecast every Nth frame, default 1) or
+//!   `"on_request": true` (only when asked), and `"name"` for [`watch`](super::watch)ers to
+//!   find the session by.
 //!   Checked by [`forecast::check_options`], the same code as `POST /predict`; answered with
 //!   `{"ready": {...}}`, which holds the session's id and its model's name. The config picks
 //!   the session's model by `POST /predict`'s rule ([`super::models`]) with the config's
@@ -14,9 +15,11 @@
 //!   first model takes 22 joints names its `layout` (or its `model`).
 //! - **Frames**: `{"t_ms": 1234.5, "frame": [...]}`. Each is checked on its own by
 //!   [`forecast::check_frame`] and kept in a bounded history: the last 360 ms (`(input_n - 1)`
-//!   frames at 25 fps) and no more. Without `fps` in the config the frames' `t_ms` are their
-//!   timestamps (`timestamps_ms` of a request); with `fps` they are taken as evenly spaced at
-//!   that rate and `t_ms` only labels them.
+//!   frames at 25 fps), and with smoothing as much before it as the fit reaches
+//!   ([`smooth::CUTOFF_SIGMAS`] times `smoothing_ms`, the config's or the server's), and no
+//!   more: the ready message's `history_ms`. Without `fps` in the config the frames' `t_ms`
+//!   are their timestamps (`timestamps_ms` of a request); with `fps` they are taken as evenly
+//!   spaced at that rate and `t_ms` only labels them.
 //! - **Forecasts**: once the history covers the model's input, a due frame builds the request
 //!   `POST /predict` would get for the history (`frames` plus `timestamps_ms` or `fps`, and the
 //!   config's fields), runs it through [`forecast::prepare`] and its model's shared batcher
@@ -69,7 +72,7 @@ use super::state::{await_batch, submit_batch, AppState};
 use super::watch::{Registry, WatchSender, Watched};
 use crate::config::ModelConfig;
 use crate::forecast::{self, Coordinates, ForecastRequest, ForecastResponse, Layout, RawFrame, RequestError, Timestamps};
-use crate::pose::resample;
+use crate::pose::{resample, smooth};
 use crate::server::error::ApiError;
 use crate::server::metrics::Metrics;
 
@@ -135,6 +138,8 @@ pub struct StreamConfig {
     pub fps: Option<f64>,
     pub horizon_ms: Option<f64>,
     pub output_fps: Option<u32>,
+    /// As `POST /predict`'s: the observed frames smoothed over time first (ms).
+    pub smoothing_ms: Option<f64>,
     /// A forecast every Nth frame (default 1).
     pub every: Option<u64>,
     /// Forecast only on `{"type": "forecast_now"}`.
@@ -398,6 +403,9 @@ struct Session {
     watched: Option<Watched>,
     /// The model's input span, ms: the history must reach back this far.
     span_ms: f64,
+    /// How far smoothing's fit reaches (ms; 0 without smoothing): the history keeps that much
+    /// before the frame the model's first sample is interpolated from.
+    reach_ms: f64,
 }
 
 /// The span of a model's input, ms: a session's history must reach back this far.
@@ -431,6 +439,7 @@ impl Session {
             waiting: None,
             watched: None,
             span_ms,
+            reach_ms: 0.0,
         }
     }
 
@@ -542,7 +551,7 @@ impl Session {
     fn configure(&mut self, text: &str) -> Result<serde_json::Value, StreamError> {
         let c: StreamConfig = serde_json::from_str(text).map_err(|e| {
             StreamError::InvalidConfig(format!(
-                "{e}; the first message is the config: {{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"every\" | \"on_request\", \"name\"}}, all optional"
+                "{e}; the first message is the config: {{\"model\", \"layout\", \"coordinates\", \"fps\", \"horizon_ms\", \"output_fps\", \"smoothing_ms\", \"every\" | \"on_request\", \"name\"}}, all optional"
             ))
         })?;
         let schedule = match (c.every, c.on_request) {
@@ -564,6 +573,7 @@ impl Session {
             return Err(StreamError::Api(ApiError::NotReady));
         }
         let span_ms = span_ms(model);
+        let reach_ms = smooth::CUTOFF_SIGMAS * request.smoothing_ms.unwrap_or(0.0);
         // The config as sent (it parsed as a config, so as JSON), for the watchers.
         let as_sent = serde_json::from_str(text).unwrap_or(serde_json::Value::Null);
         let watched = self
@@ -577,7 +587,7 @@ impl Session {
             "name": watched.name(),
             "model": model.name,
             "input_n": model.input_n,
-            "history_ms": span_ms,
+            "history_ms": span_ms + reach_ms,
             "frames_needed": c.fps.map(|fps| resample::frames_needed(span_ms, fps)),
             "horizon_ms": options.horizon_frames as u32 * model.frame_ms(),
             "output_fps": options.output_fps,
@@ -586,6 +596,7 @@ impl Session {
         }});
         self.layout = c.layout;
         self.span_ms = span_ms;
+        self.reach_ms = reach_ms;
         self.model = picked;
         self.config = Some(Config { request: c, schedule });
         self.watched = Some(watched);
@@ -604,6 +615,7 @@ impl Session {
             timestamps_ms: c.fps.is_none().then_some(Timestamps::One(times)),
             output_fps: c.output_fps,
             model: c.model.clone(),
+            smoothing_ms: self.st.opts.smoothing_for(c.smoothing_ms),
         }
     }
 
@@ -654,18 +666,22 @@ impl Session {
     fn trim(&mut self, fps: Option<f64>) {
         match fps {
             Some(fps) => {
-                let keep = resample::frames_needed(self.span_ms, fps);
+                let keep = resample::frames_needed(self.span_ms, fps) + (self.reach_ms * fps / 1000.0).ceil() as usize;
                 while self.history.len() > keep {
                     self.history.pop_front();
                 }
             }
             None => {
                 let Some(&(last, _)) = self.history.back() else { return };
-                // The oldest frame goes once the next one alone reaches back far enough.
-                while self.history.len() > 1 && resample::covers(&[self.history[1].0, last], self.span_ms) {
-                    self.history.pop_front();
+                // The frame the model's first sample is interpolated from (the newest at or
+                // before the span's start), and before it what smoothing's fit reaches.
+                let first = (0..self.history.len()).rev().find(|&i| resample::covers(&[self.history[i].0, last], self.span_ms));
+                if let Some(from) = first.map(|i| self.history[i].0 - self.reach_ms) {
+                    while self.history.len() > 1 && self.history[0].0 < from {
+                        self.history.pop_front();
+                    }
                 }
-                while self.history.len() > history_cap(self.span_ms) {
+                while self.history.len() > history_cap(self.span_ms + self.reach_ms) {
                     self.history.pop_front();
                 }
             }

@@ -250,11 +250,13 @@ impl InferBody {
         }
         let body = read_body(req, &st.opts).await?;
         let incoming = model.batcher.incoming();
-        let (m, max_sequences, root) = (model.clone(), st.opts.max_sequences, st.opts.root_forecast.clone());
+        let (m, max_sequences, root, smoothing) =
+            (model.clone(), st.opts.max_sequences, st.opts.root_forecast.clone(), st.opts.smoothing_for(None));
         let (id, prepared) = offload(body.len() > OFFLOAD_BODY_BYTES, move || -> Result<_, ApiError> {
             let req: InferRequest = forecast::read_json(&body)?;
             let id = req.id.clone();
-            let prepared = forecast::prepare_with(to_forecast_request(req)?, &m.config, max_sequences, &root)?;
+            let request = ForecastRequest { smoothing_ms: smoothing, ..to_forecast_request(req)? };
+            let prepared = forecast::prepare_with(request, &m.config, max_sequences, &root)?;
             Ok((id, prepared))
         })
         .await??;
