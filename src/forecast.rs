@@ -130,6 +130,13 @@ pub enum RequestError {
     MixedWidths { sequence: usize, frame: usize, found: usize, expected: usize },
     #[error("sequence {sequence}, frame {frame}, value {index}: {value} is not a finite 32-bit float")]
     NonFinite { sequence: usize, frame: usize, index: usize, value: f64 },
+    /// A value finite as sent that is not once in posecast's millimetres: metres times 1000,
+    /// or smoothing's fit, which may reach past its frames' values at the window's edge.
+    #[error(
+        "sequence {sequence}: a value leaves the 32-bit float range (|v| < 3.4e38) once in posecast's millimetres \
+         (after the units and the smoothing); poses of a few thousand mm are what the model takes"
+    )]
+    OutOfRange { sequence: usize },
     #[error("horizon_ms {found}: must be a positive multiple of {frame_ms} up to {max}")]
     Horizon { found: String, frame_ms: u32, max: u32 },
     #[error("sequence {sequence}, frame {frame}: {found} values, layout {layout} has {expected}")]
@@ -192,7 +199,7 @@ impl RequestError {
             RequestError::TooFewFrames { .. } => "too_few_frames",
             RequestError::FrameWidth { .. } => "bad_frame_width",
             RequestError::MixedWidths { .. } => "mixed_frame_widths",
-            RequestError::NonFinite { .. } => "non_finite_value",
+            RequestError::NonFinite { .. } | RequestError::OutOfRange { .. } => "non_finite_value",
             RequestError::Horizon { .. } => "bad_horizon",
             RequestError::LayoutWidth { .. } => "bad_frame_width",
             RequestError::MisplacedNull { .. } => "misplaced_null",
@@ -694,7 +701,10 @@ fn prepare_extended(
         }
     };
     let model_input = model_input(layout, &model_frames, n_in, config)?;
-    let last_frame = model_frames[n_in - 1].iter().flat_map(|p| p.map(|v| v as f32)).collect();
+    let last_frame: Vec<f32> = model_frames[n_in - 1].iter().flat_map(|p| p.map(|v| v as f32)).collect();
+    if !model_input.iter().chain(&last_frame).all(|v| v.is_finite()) {
+        return Err(RequestError::OutOfRange { sequence: si });
+    }
     Ok(SequenceInput { layout, model_input, last_frame, restore: Some(Restore { axes, last_observed, world }) })
 }
 

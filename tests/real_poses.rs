@@ -549,3 +549,25 @@ async fn a_servers_smoothing_applies_to_requests_that_give_none() {
     server.stop().await;
     assert_ne!(run(&m, json!({"frames": noisy})).frames, run(&m, json!({"frames": noisy, "smoothing_ms": 40})).frames);
 }
+
+/// A value finite as sent that leaves a 32-bit float's range in posecast's millimetres is a
+/// clear 422, never an infinite model input: 3e38 m (3e41 mm), and frames of -3e38 and +3e38
+/// mm whose smoothed last frame the local linear fit carries past 3.4e38 (its coefficients at
+/// the window's edge sum to 1.28 in magnitude at 100 ms). Without smoothing the same frames
+/// are served.
+#[test]
+fn values_that_leave_the_float_range_after_units_or_smoothing_are_clear_errors() {
+    let m = model();
+    let mut frames = vec![vec![0.0; 66]; 10];
+    frames[9][0] = 3e38;
+    let (code, message) = err_code(&m, json!({"frames": frames, "coordinates": {"units": "m"}}));
+    assert_eq!(code, "non_finite_value", "{message}");
+    assert!(message.contains("sequence 0") && message.contains("32-bit float range"), "{message}");
+    for (k, f) in frames.iter_mut().enumerate() {
+        f[0] = if k < 6 { -3e38 } else { 3e38 };
+    }
+    let (code, message) = err_code(&m, json!({"frames": frames, "smoothing_ms": 100}));
+    assert_eq!(code, "non_finite_value", "{message}");
+    assert!(run(&m, json!({"frames": frames})).frames.is_some());
+    assert!(run(&m, json!({"frames": frames, "fps": 25})).frames.is_some());
+}
