@@ -382,7 +382,7 @@ pub fn check_options(req: &ForecastRequest, config: &ModelConfig) -> Result<Requ
         }
     }
     let smoothing_ms = req.smoothing_ms.unwrap_or(0.0);
-    if !(smoothing_ms.is_finite() && (0.0..=smooth::MAX_SIGMA_MS).contains(&smoothing_ms)) {
+    if !smooth::is_valid_sigma(smoothing_ms) {
         return Err(RequestError::Smoothing(smoothing_ms));
     }
     let output_fps = req.output_fps.unwrap_or(config.fps);

@@ -152,7 +152,7 @@ pub fn evaluate_fixture(
     if models.is_empty() {
         bail!("no model to score");
     }
-    if let Some(s) = smoothing_ms.iter().find(|s| !(s.is_finite() && **s > 0.0 && **s <= smooth::MAX_SIGMA_MS)) {
+    if let Some(s) = smoothing_ms.iter().find(|s| !(**s > 0.0 && smooth::is_valid_sigma(**s))) {
         bail!("smoothing {s} ms: each must be above 0 and at most {} ms", smooth::MAX_SIGMA_MS);
     }
     if !smoothing_ms.is_empty() && !models.iter().any(|m| m.config().skeleton == &H36M17) {
@@ -229,9 +229,9 @@ pub fn smoothed_suffix(smoothing_ms: f64) -> String {
 fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>, smoothing_ms: f64) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
     let c = model.config();
     let n_in = c.input_n;
-    // Smoothing's fit reaches CUTOFF_SIGMAS sigma back: send that much more history where the
+    // Smoothing's fit reaches `smooth::reach_ms` back: send that much more history where the
     // sequence has it, as a caller that keeps its frames would.
-    let context = (smooth::CUTOFF_SIGMAS * smoothing_ms / 40.0).ceil() as usize;
+    let context = (smooth::reach_ms(smoothing_ms) / 40.0).ceil() as usize;
     let sequences: Vec<Vec<Vec<f64>>> = seq
         .ends
         .iter()

@@ -23,6 +23,17 @@ pub const CUTOFF_SIGMAS: f64 = 3.0;
 /// The longest smoothing a request may ask for, ms: wider would average over whole motions.
 pub const MAX_SIGMA_MS: f64 = 500.0;
 
+/// Whether `sigma_ms` is a smoothing a request or the server may ask for: 0 (none) to
+/// [`MAX_SIGMA_MS`].
+pub fn is_valid_sigma(sigma_ms: f64) -> bool {
+    (0.0..=MAX_SIGMA_MS).contains(&sigma_ms)
+}
+
+/// How far (ms) the fit at a frame reaches to either side: frames further away get no weight.
+pub fn reach_ms(sigma_ms: f64) -> f64 {
+    CUTOFF_SIGMAS * sigma_ms
+}
+
 /// Every frame (joints, in any units) replaced by the Gaussian-weighted local linear fit over
 /// time at its own time (see the module docs). `times` are the frames' timestamps (ms,
 /// increasing); `sigma_ms` > 0.
@@ -44,7 +55,7 @@ pub fn local_linear_at(frames: &[Vec<Point>], times: &[f64], sigma_ms: f64, at: 
 
 /// The fit at frame `i`'s time over the frames within [`CUTOFF_SIGMAS`] sigma of it.
 fn fit_at(frames: &[Vec<Point>], times: &[f64], sigma_ms: f64, i: usize) -> Vec<Point> {
-    let (t0, reach) = (times[i], CUTOFF_SIGMAS * sigma_ms);
+    let (t0, reach) = (times[i], reach_ms(sigma_ms));
     let near = times.partition_point(|&t| t < t0 - reach)..times.partition_point(|&t| t <= t0 + reach);
     // The design's moments: S0 = sum w, S1 = sum w d, S2 = sum w d^2.
     let kernel: Vec<(usize, f64, f64)> = near

@@ -184,7 +184,7 @@ impl ServerOptions {
         if !(self.session_max_fps >= 1.0 && self.session_max_fps <= 10_000.0) {
             return fail("--session-max-fps must be 1 to 10000".into());
         }
-        if !(self.smoothing_ms.is_finite() && (0.0..=crate::pose::smooth::MAX_SIGMA_MS).contains(&self.smoothing_ms)) {
+        if !crate::pose::smooth::is_valid_sigma(self.smoothing_ms) {
             return fail(format!("--smoothing-ms must be 0 (none) to {}", crate::pose::smooth::MAX_SIGMA_MS));
         }
         if self.api_key.as_deref().is_some_and(|k| k.is_empty() || HeaderValue::from_str(k).is_err()) {

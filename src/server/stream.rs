@@ -16,7 +16,7 @@
 //! - **Frames**: `{"t_ms": 1234.5, "frame": [...]}`. Each is checked on its own by
 //!   [`forecast::check_frame`] and kept in a bounded history: the last 360 ms (`(input_n - 1)`
 //!   frames at 25 fps), and with smoothing as much before it as the fit reaches
-//!   ([`smooth::CUTOFF_SIGMAS`] times `smoothing_ms`, the config's or the server's), and no
+//!   ([`smooth::reach_ms`] of `smoothing_ms`, the config's or the server's), and no
 //!   more: the ready message's `history_ms`. Without `fps` in the config the frames' `t_ms`
 //!   are their timestamps (`timestamps_ms` of a request); with `fps` they are taken as evenly
 //!   spaced at that rate and `t_ms` only labels them.
@@ -573,7 +573,7 @@ impl Session {
             return Err(StreamError::Api(ApiError::NotReady));
         }
         let span_ms = span_ms(model);
-        let reach_ms = smooth::CUTOFF_SIGMAS * request.smoothing_ms.unwrap_or(0.0);
+        let reach_ms = smooth::reach_ms(request.smoothing_ms.unwrap_or(0.0));
         // The config as sent (it parsed as a config, so as JSON), for the watchers.
         let as_sent = serde_json::from_str(text).unwrap_or(serde_json::Value::Null);
         let watched = self
