@@ -28,11 +28,13 @@ RUN if [ -n "$APT_MIRROR" ]; then echo "deb $APT_MIRROR bookworm main" > /etc/ap
  && rm -rf /var/lib/apt/lists/* /var/cache/apt/*.bin /var/cache/apt/archives/*.deb
 RUN groupadd --system --gid 10001 posecast \
  && useradd --system --uid 10001 --gid 10001 --home-dir /app --shell /usr/sbin/nologin posecast
+# The working directory holds weights/ (copied below), so `serve`'s default weights, the
+# shipped 22-joint and H36M-17 models, resolve here; POSECAST_WEIGHTS=FILE-or-DIR (one value)
+# or `serve --weights ...` repeated serves others.
 WORKDIR /app
 ENV NVIDIA_VISIBLE_DEVICES=all \
     NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics \
     POSECAST_ADDR=0.0.0.0:8080 \
-    POSECAST_WEIGHTS=/app/weights/tim-h36m-10-25.safetensors \
     POSECAST_BACKEND=auto \
     POSECAST_LOG_FORMAT=json \
     RUST_LOG=info
@@ -67,5 +69,5 @@ RUN --mount=type=cache,target=/usr/local/cargo/registry \
 # ---- runtime (default) -------------------------------------------------------------------
 FROM runtime-base AS runtime
 COPY --from=builder /usr/local/bin/posecast /usr/local/bin/posecast
-# The shipped weights (the trainer writes weights/tim-h36m-10-25.safetensors).
+# The shipped weights: the models `serve` serves by default, and the learned root forecast.
 COPY weights/ /app/weights/

@@ -10,7 +10,9 @@ services:
     environment:
       POSECAST_ADDR: "0.0.0.0:8080"
       POSECAST_BACKEND: auto
-      POSECAST_WEIGHTS: /app/weights/tim-h36m-10-25.safetensors
+      # Unset: the shipped 22-joint and H36M-17 models (the image's /app/weights). One file
+      # or directory here serves only that.
+      # POSECAST_WEIGHTS: /app/weights/tim-h36m-10-25.safetensors
       POSECAST_MAX_BATCH: "256"
       POSECAST_MAX_DELAY_MS: "2"
       POSECAST_QUEUE: "1024"

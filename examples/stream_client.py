@@ -8,9 +8,11 @@ posecast did not write speaks the protocol (see README.md, "Streaming"):
     python3 examples/stream_client.py --url ws://127.0.0.1:8080/v1/stream \
         --fixture ../shared/fixtures/pose-estimators/mhformer_sample_video_3d.json --frames 60
 
-The fixtures are H36M-17 (VideoPose3D's joint order), metres, camera axes (y down). posecast has
-no H36M-17 model yet (such frames get `layout_needs_model`), so this client sends them as
-32-joint frames: the 17 joints where the 32-joint skeleton has them, the six duplicated joints
+The fixtures are H36M-17 (VideoPose3D's joint order), metres, camera axes (y down). By default
+(--layout h36m-17) the frames are sent as they are, in the world frame (camera coordinates are
+one): a server of the shipped models forecasts them with its H36M-17 model and answers in the
+same coordinates. --layout h36m-32 sends them to a 22-joint model instead, as 32-joint frames
+in the root frame: the 17 joints where the 32-joint skeleton has them, the six duplicated joints
 copied from the joints they duplicate, and the nine the estimator lacks (spine base, toes, hand
 ends) placed at their parent joint. That is a crude completion, enough to drive the model, not
 a good one: `posecast eval-estimators` does better (reference rest-pose offsets).
@@ -32,6 +34,8 @@ import websockets
 
 # The 32-joint Human3.6M skeleton's joints that H36M-17's joints are, in H36M-17's order.
 H36M17_IN_32 = [0, 1, 2, 3, 6, 7, 8, 12, 13, 14, 15, 17, 18, 19, 25, 26, 27]
+# The head, printed for each forecast: its index in each layout.
+HEAD = {"h36m-17": 10, "h36m-32": 15}
 # Joints H36M-17 lacks, each placed at another joint: duplicates at what they duplicate,
 # the rest at their parent (in index order, so a parent is always placed first).
 PLACED_AT = {4: 3, 5: 3, 9: 8, 10: 8, 11: 0, 16: 13, 20: 19, 21: 19, 22: 19, 23: 19, 24: 13, 28: 27, 29: 27, 30: 27, 31: 27}
@@ -51,10 +55,13 @@ async def run(args):
         fixture = json.load(f)
     if fixture.get("layout") != "h36m-17":
         sys.exit(f"{args.fixture}: expected an H36M-17 fixture, got layout {fixture.get('layout')!r}")
-    frames = [to_32(fr) for fr in fixture["frames"][: args.frames]]
+    frames = fixture["frames"][: args.frames]
+    if args.layout == "h36m-32":
+        frames = [to_32(fr) for fr in frames]
+    frame = "world" if args.layout == "h36m-17" else "root"
     config = {
-        "layout": "h36m-32",
-        "coordinates": {"frame": "root", "units": fixture.get("units", "m"), "up": "-y"},
+        "layout": args.layout,
+        "coordinates": {"frame": frame, "units": fixture.get("units", "m"), "up": "-y"},
         "horizon_ms": args.horizon_ms,
     }
     if args.name:
@@ -81,8 +88,9 @@ async def run(args):
                     continue
                 fc = msg["forecast"]
                 last = fc["frames"][-1]
-                # Joint 15 (head) of the 32-joint layout, at the end of the horizon.
-                head = [round(v, 4) for v in last[3 * 15 : 3 * 15 + 3]]
+                # The head, at the end of the horizon.
+                h = HEAD[args.layout]
+                head = [round(v, 4) for v in last[3 * h : 3 * h + 3]]
                 print(
                     f"forecast t_ms={msg['t_ms']:.1f}: {len(fc['frames'])} frames at {fc['fps']} fps to +{fc['horizon_ms']} ms; "
                     f"head at +{fc['horizon_ms']} ms: {head} {fc['coordinates']['units']}",
@@ -126,6 +134,12 @@ def main():
     p.add_argument("--frames", type=int, default=100, help="frames to send at most")
     p.add_argument("--fps", type=float, default=25.0, help="the rate frames are sent and stamped at")
     p.add_argument("--horizon-ms", type=int, default=1000)
+    p.add_argument(
+        "--layout",
+        choices=sorted(HEAD),
+        default="h36m-17",
+        help="h36m-17: the frames as they are, world frame (an H36M-17 model); h36m-32: completed to 32 joints (a 22-joint model)",
+    )
     p.add_argument("--api-key")
     p.add_argument("--name", help="the session's name, to watch it by (GET /v1/stream/watch/NAME, the live page)")
     p.add_argument("--lockstep", action="store_true", help="wait for each due frame's forecast before sending the next")

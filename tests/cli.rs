@@ -191,8 +191,16 @@ fn shipped_weights() -> std::path::PathBuf {
     std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/tim-h36m-10-25.safetensors"))
 }
 
+fn shipped_h36m17_weights() -> std::path::PathBuf {
+    std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/tim-h36m17-10-25.safetensors"))
+}
+
+fn predict_output_with(weights: &std::path::Path, path: &std::path::Path) -> std::process::Output {
+    bin().args(["predict", "--weights", weights.to_str().unwrap(), "--input", path.to_str().unwrap()]).output().unwrap()
+}
+
 fn predict_output(path: &std::path::Path) -> std::process::Output {
-    bin().args(["predict", "--weights", shipped_weights().to_str().unwrap(), "--input", path.to_str().unwrap()]).output().unwrap()
+    predict_output_with(&shipped_weights(), path)
 }
 
 fn predict_file(path: &std::path::Path) -> serde_json::Value {
@@ -202,7 +210,7 @@ fn predict_file(path: &std::path::Path) -> serde_json::Value {
 }
 
 #[test]
-fn every_example_request_is_accepted_on_the_shipped_weights() {
+fn every_example_request_is_accepted_by_a_shipped_model_of_its_layout() {
     let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/requests"));
     let mut seen = 0;
     for entry in std::fs::read_dir(dir).unwrap() {
@@ -212,14 +220,17 @@ fn every_example_request_is_accepted_on_the_shipped_weights() {
         }
         let request: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
         seen += 1;
-        if request["layout"] == "h36m-17" {
-            // For the H36M-17 model, not shipped yet: the 22-joint one says which it needs.
+        let got = if request["layout"] == "h36m-17" {
+            // For the shipped H36M-17 model; the 22-joint one says that it needs that model.
             let out = predict_output(&path);
             assert!(!out.status.success(), "{}", path.display());
             assert!(String::from_utf8_lossy(&out.stderr).contains("needs the model `tim-h36m17-10-25`"), "{}", path.display());
-            continue;
-        }
-        let got = predict_file(&path);
+            let out = predict_output_with(&shipped_h36m17_weights(), &path);
+            assert!(out.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
+            serde_json::from_slice(&out.stdout).unwrap()
+        } else {
+            predict_file(&path)
+        };
         let fps = got["fps"].as_u64().unwrap();
         let horizon = got["horizon_ms"].as_u64().unwrap();
         assert_eq!(Some(fps), request["output_fps"].as_u64().or(Some(25)), "{}", path.display());

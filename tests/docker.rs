@@ -208,17 +208,42 @@ fn dockerfile_runs_the_server_with_flags_and_variables_it_accepts() {
         }
     }
 
-    // Weights: copied from the repository's weights/, the path is the binary's default
-    // (what the trainer writes) or a file that exists.
+    // Weights: the repository's weights/ copied into the image. Unless the image names its
+    // own (POSECAST_WEIGHTS, which must then be a file the copy holds), the binary's defaults,
+    // relative to the working directory, must all land in the copy: every shipped model.
     let copies = all("COPY");
     let weights_copy = copies.iter().find(|c| c.contains("weights/")).expect("a COPY of weights/");
     let parts: Vec<&str> = weights_copy.split_whitespace().filter(|p| !p.starts_with("--")).collect();
     let (src, dst) = (parts[0], parts[1]);
     assert!(repo().join(src).is_dir(), "{src} is not a directory of the repository");
-    let wpath = &env["POSECAST_WEIGHTS"];
-    let rel = Path::new(src).join(wpath.strip_prefix(dst).unwrap_or_else(|| panic!("{wpath} is not under {dst}")));
-    let default = serve_help.split("[default: ").nth(1).unwrap().split(']').next().unwrap();
-    assert!(repo().join(&rel).is_file() || rel == Path::new(default), "{} neither exists nor is the default {default}", rel.display());
+    let in_copy = |path: &Path| -> PathBuf {
+        let under = path.strip_prefix(dst).unwrap_or_else(|_| panic!("{} is not under {dst}", path.display()));
+        repo().join(src).join(under)
+    };
+    match env.get("POSECAST_WEIGHTS") {
+        Some(wpath) => assert!(in_copy(Path::new(wpath)).exists(), "POSECAST_WEIGHTS {wpath} is not in the copy of {src}"),
+        None => {
+            // The runtime stages' working directory: runtime-base's.
+            let mut stage_name = String::new();
+            let mut workdir = None;
+            for (i, rest) in &inst {
+                if i == "FROM" {
+                    stage_name = rest.split_once(" AS ").map(|(_, n)| n.trim().to_string()).unwrap_or_default();
+                } else if i == "WORKDIR" && stage_name == "runtime-base" {
+                    workdir = Some(rest.clone());
+                }
+            }
+            let workdir = workdir.expect("a WORKDIR in runtime-base");
+            let weights_help = serve_help.split("--weights").nth(1).unwrap();
+            let defaults = weights_help.split("[default: ").nth(1).unwrap().split(']').next().unwrap();
+            let defaults: Vec<&str> = defaults.split_whitespace().collect();
+            assert_eq!(defaults.len(), 2, "{defaults:?}");
+            for d in defaults {
+                let file = in_copy(&Path::new(&workdir).join(d));
+                assert!(file.is_file(), "the default weights {d} (from {workdir}) are not in the repository: {}", file.display());
+            }
+        }
+    }
 
     // A non-root user runs it.
     let user = all("USER");

@@ -571,3 +571,42 @@ fn values_that_leave_the_float_range_after_units_or_smoothing_are_clear_errors()
     assert!(run(&m, json!({"frames": frames})).frames.is_some());
     assert!(run(&m, json!({"frames": frames, "fps": 25})).frames.is_some());
 }
+
+/// The world-frame protocol (`eval --frame world`) scores each model on its own joints: all 32
+/// for the 22-joint model, the 17 of H36M-17 for the H36M-17 one. Its check row (the model's
+/// root-frame forecast placed with the true future root) is the standard table over the same
+/// joints, so the protocol sends and scores the same windows the standard one does; every row
+/// is finite and positive, and the table names the joints when they are not all 32.
+#[test]
+fn world_protocol_scores_each_model_on_its_own_joints_and_its_check_row_is_the_standard_table() {
+    use posecast::data::Protocol;
+    use posecast::eval::{evaluate, world::evaluate_world};
+    use posecast::forecast::Layout;
+
+    let Some(sh) = common::shared() else { return };
+    let data = sh.join("data/h36m");
+    let weights = |name: &str| {
+        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("weights/{name}.safetensors"));
+        CpuBackend::new(&ModelWeights::load(&path).unwrap())
+    };
+    for (name, scored) in [("tim-h36m-10-25", Layout::Joints32), ("tim-h36m17-10-25", Layout::H36m17)] {
+        let m = weights(name);
+        let world = evaluate_world(&m, &data, &["walking"], None).unwrap();
+        assert_eq!(world.scored, scored, "{name}");
+        assert_eq!(world.windows, 8, "{name}");
+        let standard = evaluate(&m, &data, Protocol::Standard, &["walking"]).unwrap();
+        assert_eq!(standard.scored, scored.name(), "{name}");
+        assert_eq!(world.horizons_ms, standard.horizons_ms, "{name}");
+        let row = |label: &str| &world.average[world.methods.iter().position(|m| m == label).unwrap()];
+        let check = row("posecast, future root known (check)");
+        let table = standard.action("walking").unwrap();
+        for ((ms, w), s) in world.horizons_ms.iter().zip(check).zip(&table) {
+            assert!((w - s).abs() < 0.05, "{name} at {ms} ms: the check row {w:.3} mm, the standard table {s:.3} mm");
+        }
+        for (label, values) in world.methods.iter().zip(&world.average) {
+            assert!(values.iter().all(|v| v.is_finite() && *v > 0.0), "{name}: {label}: {values:?}");
+        }
+        let text = world.table(false);
+        assert_eq!(text.contains("MPJPE over the 17 joints of h36m-17."), scored == Layout::H36m17, "{name}: {text}");
+    }
+}

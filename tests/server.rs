@@ -1667,7 +1667,15 @@ async fn a_stalled_v2_upload_gets_408_within_the_body_deadline() {
 fn the_binary_serves_several_weight_files_or_a_directory() {
     let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/weights");
     let (a, b) = (format!("{shipped}/tim-h36m-10-10.safetensors"), format!("{shipped}/tim-h36m-10-25.safetensors"));
-    for args in [vec!["--weights", a.as_str(), "--weights", b.as_str()], vec!["--weights", shipped]] {
+    // Two files; the directory of the three shipped models; no --weights at all (from the
+    // repository root, where the cargo test runs): the 22-joint model, the default, and the
+    // H36M-17 one, so that 51-value frames are forecast too.
+    let cases: [(Vec<&str>, &[&str]); 3] = [
+        (vec!["--weights", a.as_str(), "--weights", b.as_str()], &["tim-h36m-10-10", "tim-h36m-10-25"]),
+        (vec!["--weights", shipped], &["tim-h36m-10-10", "tim-h36m-10-25", "tim-h36m17-10-25"]),
+        (vec![], &["tim-h36m-10-25", "tim-h36m17-10-25"]),
+    ];
+    for (args, expected) in cases {
         let (child, url) = serve_args(&args);
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
         let names = rt.block_on(async {
@@ -1677,9 +1685,17 @@ fn the_binary_serves_several_weight_files_or_a_directory() {
             let body = json!({ "frames": sequence(41, 10, 66), "horizon_ms": 1000 }).to_string();
             let r = c.post_json("/predict", &[], body).await.unwrap();
             assert_eq!(r.json().unwrap()["model"], "tim-h36m-10-25", "{}", r.text());
+            let body = json!({ "frames": sequence(43, 10, 51) }).to_string();
+            let r = c.post_json("/predict", &[], body).await.unwrap();
+            let answer = r.json().unwrap();
+            if expected.contains(&"tim-h36m17-10-25") {
+                assert_eq!((r.status.as_u16(), &answer["model"]), (200, &json!("tim-h36m17-10-25")), "{}", r.text());
+            } else {
+                assert_eq!((r.status.as_u16(), &answer["error"]["code"]), (422, &json!("layout_needs_model")), "{}", r.text());
+            }
             listed["models"].as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap().to_string()).collect::<Vec<_>>()
         });
-        assert_eq!(names, ["tim-h36m-10-10", "tim-h36m-10-25"], "{args:?}");
+        assert_eq!(names, expected, "{args:?}");
         stop_child(child);
     }
     // A directory without weight files, and two files of one model, stop it at start.

@@ -166,10 +166,14 @@ fn bad_metadata_is_reported() {
 fn shipped_weights_carry_their_card_and_beat_zero_velocity() {
     use posecast::baseline::ZeroVelocity;
     use posecast::data::Protocol;
-    use posecast::eval::evaluate;
+    use posecast::eval::evaluate_on;
+    use posecast::forecast::Layout;
     use posecast::CpuBackend;
 
-    for (name, output_n) in [("tim-h36m-10-25", 25), ("tim-h36m-10-10", 10)] {
+    // Each model scored on its own joints; zero-velocity on the same ones.
+    for (name, output_n, joints) in
+        [("tim-h36m-10-25", 25, None), ("tim-h36m-10-10", 10, None), ("tim-h36m17-10-25", 25, Some(Layout::H36m17))]
+    {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("weights/{name}.safetensors"));
         let w = ModelWeights::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert_eq!((w.config.name.as_str(), w.config.input_n, w.config.output_n), (name, 10, output_n));
@@ -182,8 +186,9 @@ fn shipped_weights_carry_their_card_and_beat_zero_velocity() {
         let Some(sh) = common::shared() else { continue };
         let actions = ["walking", "eating", "smoking"];
         let data = sh.join("data/h36m");
-        let ours = evaluate(&CpuBackend::new(&w), &data, Protocol::Standard, &actions).unwrap();
-        let zero = evaluate(&ZeroVelocity::new(10, output_n), &data, Protocol::Standard, &actions).unwrap();
+        let ours = evaluate_on(&CpuBackend::new(&w), &data, Protocol::Standard, &actions, joints).unwrap();
+        let zero = evaluate_on(&ZeroVelocity::new(10, output_n), &data, Protocol::Standard, &actions, joints).unwrap();
+        assert_eq!((ours.scored, zero.scored), (if joints.is_some() { ("h36m-17", "h36m-17") } else { ("h36m-32", "h36m-32") }), "{name}");
         assert_eq!(ours.horizons_ms, zero.horizons_ms);
         for a in actions {
             let (o, z) = (ours.action(a).unwrap(), zero.action(a).unwrap());
@@ -210,7 +215,7 @@ fn split_file(bytes: &[u8]) -> (serde_json::Map<String, serde_json::Value>, &[u8
 fn shipped_weights_write_back_to_the_same_tensors_and_metadata() {
     use posecast::weights::{batchnorm_layers, NUM_BATCHES_TRACKED};
 
-    for name in ["tim-h36m-10-25", "tim-h36m-10-10"] {
+    for (name, skeleton) in [("tim-h36m-10-25", "h36m"), ("tim-h36m-10-10", "h36m"), ("tim-h36m17-10-25", "h36m-17")] {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("weights/{name}.safetensors"));
         let original = std::fs::read(&path).unwrap();
         let w = ModelWeights::from_bytes(&original).unwrap();
@@ -229,7 +234,7 @@ fn shipped_weights_write_back_to_the_same_tensors_and_metadata() {
         assert_eq!(header.len(), 209, "{name}");
         // A file exported before those keys existed lacks them; a newer one (the clean
         // 10 -> 25 file) has them, and then they are compared like the rest.
-        for (key, value) in [("skeleton", "h36m"), ("tim_layout", "5-10")] {
+        for (key, value) in [("skeleton", skeleton), ("tim_layout", "5-10")] {
             assert_eq!(meta_back.get(key), Some(&value.into()), "{name}: {key} written");
             if meta.get(key).is_none() {
                 meta_back.as_object_mut().unwrap().remove(key);

@@ -306,7 +306,7 @@ const transport = () => document.querySelector("input[name=transport]:checked").
 async function forecastWindow(raw, request) {
   const layout = layoutOf(raw[0], request.layout);
   if (transport() === "predict") {
-    const body = withModel(Object.assign({}, request, { frames: raw }));
+    const body = withSmoothing(withModel(Object.assign({}, request, { frames: raw })));
     const r = await api("/predict", body);
     state.forecast = r.frames.map((f) => toPose(f, layout, request.coordinates));
     gotForecast();
@@ -314,8 +314,8 @@ async function forecastWindow(raw, request) {
   }
   closeStream();
   const config = { layout };
-  for (const k of ["model", "coordinates", "fps"]) if (request[k] !== undefined) config[k] = request[k];
-  withModel(config);
+  for (const k of ["model", "coordinates", "fps", "smoothing_ms"]) if (request[k] !== undefined) config[k] = request[k];
+  withSmoothing(withModel(config));
   const done = new Promise((resolve) => {
     openStream(config, (m) => {
       state.forecast = (m.forecast.frames || []).map((f) => toPose(f, layout, request.coordinates));
@@ -367,8 +367,8 @@ function startLive(raw, request, note) {
   closeStream();
   if (transport() === "stream") {
     const config = { layout, fps };
-    for (const k of ["model", "coordinates"]) if (request[k] !== undefined) config[k] = request[k];
-    withModel(config);
+    for (const k of ["model", "coordinates", "smoothing_ms"]) if (request[k] !== undefined) config[k] = request[k];
+    withSmoothing(withModel(config));
     openStream(config, (m) => {
       const base = Math.round((m.t_ms * fps) / 1000);
       state.live.latest = { base, poses: (m.forecast.frames || []).map((f) => toPose(f, layout, request.coordinates)) };
@@ -401,8 +401,11 @@ function liveStep() {
   // refused the file's frames (said once, not every frame).
   if (i + 1 < n || live.inFlight || live.refused) return;
   live.inFlight = true;
-  const frames = live.raw.slice(i + 1 - n, i + 1);
-  const body = Object.assign({}, live.request, { frames });
+  const body = withSmoothing(Object.assign({}, live.request));
+  // A smoothed request also sends the frames the fit reaches before the model's span (3 sigma:
+  // the server's smooth::reach_ms), so that its edge is fitted as a stream session's would be.
+  const reach = Math.ceil((3 * (body.smoothing_ms || 0) * live.fps) / 1000 - 1e-9);
+  body.frames = live.raw.slice(Math.max(0, i + 1 - n - reach), i + 1);
   delete body.sequences;
   delete body.timestamps_ms;
   api("/predict", body).then((r) => {
@@ -691,6 +694,16 @@ function withModel(request) {
   return request;
 }
 
+// The page's input smoothing (ms; see `smoothing_ms` in the README) goes into every request
+// and stream config that gives none of its own; empty leaves the server's default (`serve
+// --smoothing-ms`). The server judges the value: one out of range is its 422 `bad_smoothing`,
+// shown like any refusal.
+function withSmoothing(request) {
+  const text = $("smoothing").value.trim();
+  if (text !== "" && request.smoothing_ms === undefined) request.smoothing_ms = Number(text);
+  return request;
+}
+
 function chooseModel(m) {
   state.model = { name: m.name, input_n: m.input_n, output_n: m.output_n, fps: m.fps, horizon_ms: m.horizon_ms,
     layouts: (m.frame_layouts || []).map((l) => l.layout) };
@@ -716,6 +729,7 @@ async function start() {
   wire();
   if (params.get("transport") === "stream") document.querySelector("input[name=transport][value=stream]").checked = true;
   if (params.get("key")) $("key").value = params.get("key");
+  if (params.get("smoothing") !== null) $("smoothing").value = params.get("smoothing");
   try {
     state.models = (await api("/v1/models")).models;
     const sel = $("models");

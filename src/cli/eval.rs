@@ -156,8 +156,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         if args.protocol != Protocol::Standard {
             bail!("--frame world scores the standard windows only");
         }
-        if skeleton != &H36M || args.layout.is_some() {
-            bail!("--frame world scores 32-joint world poses of a 22-joint model (no --layout, no H36M-17 model)");
+        if args.layout.is_some() {
+            bail!("--frame world scores the model's own joints in world coordinates (no --layout): all 32 for a 22-joint model, the 17 for an H36M-17 one");
         }
         // The table has a row for the root held and for constant velocity whatever the choice;
         // the learned map's rows where it is given.

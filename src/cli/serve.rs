@@ -2,9 +2,9 @@
 //! containers), their checks, and the process around [`Server`]: weights, backend, listener,
 //! warm-up, and the shutdown on SIGTERM/SIGINT with a bounded drain.
 //!
-//! `--weights` names one weight file (the default, or `POSECAST_WEIGHTS`), is repeated for
-//! several, or names a directory (every `*.safetensors` in it, sorted by file name): each
-//! file is one served model, in that order, the first the default (see
+//! `--weights` names one weight file (or `POSECAST_WEIGHTS` does), is repeated for several,
+//! or names a directory (every `*.safetensors` in it, sorted by file name): each file is one
+//! served model, in that order, the first the default (see
 //! [`posecast::server::models`] for which model answers a request). Every model gets its own
 //! backend of `--backend` (a GPU one with the CPU as its fallback) and its own batcher.
 
@@ -29,14 +29,17 @@ use tokio::sync::oneshot;
 use super::logging::LogFormat;
 use super::runtime::{runtime, shutdown_signal, Threads};
 
-/// Where `serve` looks for weights unless told otherwise (relative to the working directory).
-pub const DEFAULT_WEIGHTS: &str = "weights/tim-h36m-10-25.safetensors";
+/// The models `serve` serves unless told otherwise (relative to the working directory): the
+/// shipped 22-joint model, the default, and beside it the H36M-17 one, so that pose-estimator
+/// frames (51 values) are forecast out of the box as well as the benchmark's own.
+pub const DEFAULT_WEIGHTS: [&str; 2] = ["weights/tim-h36m-10-25.safetensors", "weights/tim-h36m17-10-25.safetensors"];
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
     /// Weight file (safetensors), or a directory of them (every *.safetensors, sorted).
-    /// Repeat it to serve several models; the first is the default.
-    #[arg(long, env = "POSECAST_WEIGHTS", default_value = DEFAULT_WEIGHTS)]
+    /// Repeat it to serve several models; the first is the default. Unless given: the shipped
+    /// 22-joint model and the H36M-17 one.
+    #[arg(long, env = "POSECAST_WEIGHTS", default_values = DEFAULT_WEIGHTS)]
     weights: Vec<PathBuf>,
     #[arg(long, env = "POSECAST_BACKEND", value_enum, default_value = "auto")]
     backend: BackendKind,
@@ -202,9 +205,9 @@ fn weight_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
             files.push(path.clone());
         } else {
             bail!(
-                "weight file {} not found: give --weights FILE or DIR (or POSECAST_WEIGHTS); the trainer writes {}",
+                "weight file {} not found: give --weights FILE or DIR (or POSECAST_WEIGHTS); the shipped models are {}",
                 path.display(),
-                DEFAULT_WEIGHTS
+                DEFAULT_WEIGHTS.join(" and ")
             );
         }
     }

@@ -1,10 +1,13 @@
 //! The world-frame protocol (`posecast eval --frame world`): the standard S5 windows with the
-//! recordings' real root motion kept ([`crate::data::root_motion`]), MPJPE over all 32 joints
-//! in world coordinates (mm).
+//! recordings' real root motion kept ([`crate::data::root_motion`]), MPJPE in world
+//! coordinates (mm) over the joints of the model's layout: all 32 for a 22-joint model, the 17
+//! of H36M-17 for an H36M-17 model (the mocap's own joints, as a perfect pose estimator would
+//! give them).
 //!
 //! Each window's 10 observed frames are sent as a world-frame request (`"coordinates":
-//! {"frame": "world"}`, 32-joint layout) through the same code as `POST /predict`, so the score
-//! is the served pipeline's: canonicalisation, retargeting, the model, the root forecast. Beside
+//! {"frame": "world"}`, 32-joint or H36M-17 layout) through the same code as `POST /predict`,
+//! so the score is the served pipeline's: canonicalisation (for H36M-17 the least-squares fit
+//! over pelvis, hips and spine), retargeting, the model, the root forecast. Beside
 //! it, on the same windows: the model's canonical forecast placed with the true future root (a
 //! check: it equals the standard table, since only the body is then forecast), zero-velocity
 //! (the last observed world pose held), constant velocity of every joint (each joint continues
@@ -21,8 +24,7 @@ use crate::backend::Backend;
 use crate::data::h36m::TEST_SUBJECT;
 use crate::data::protocol::{test_set, Protocol, TestSet};
 use crate::data::root_motion::{load_world_sequence, WorldSequence};
-use crate::data::skeleton::JOINTS;
-use crate::forecast::{self, Coordinates, ForecastRequest, Frame};
+use crate::forecast::{self, Coordinates, ForecastRequest, Frame, Layout};
 use crate::pose::learned_root::LearnedRoot;
 use crate::pose::root::RootForecast;
 use crate::pose::{norm, sub, Point};
@@ -51,6 +53,8 @@ pub struct WorldReport {
     pub average: Vec<Vec<f64>>,
     pub windows: usize,
     pub skipped: Vec<String>,
+    /// The layout whose joints the errors average over (`h36m-32`, `h36m-17`).
+    pub scored: Layout,
 }
 
 fn mpjpe(a: &[Point], b: &[Point]) -> f64 {
@@ -63,6 +67,13 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
     let n_in = c.input_n;
     let frames = eval_frames(c.output_n, c.frame_ms());
     let root = root.filter(|r| r.fits_model(c));
+    // The joints sent, forecast and scored: the model's full layout, as 32-joint indices.
+    let layout = if c.skeleton.full_layout == Layout::H36m17.name() { Layout::H36m17 } else { Layout::Joints32 };
+    if layout.skeleton().dataset != c.skeleton.dataset || !c.skeleton.is_h36m() {
+        return Err(EvalError::Skeleton(format!("model `{}`: the world-frame protocol scores Human3.6M models", c.name)));
+    }
+    let joints = layout.joints();
+    let pick = |f: Vec<Point>| -> Vec<Point> { joints.iter().map(|&j| f[j]).collect() };
     let rows: Vec<usize> = (0..METHODS.len()).filter(|i| root.is_some() || !LEARNED_ROWS.contains(i)).collect();
     let mut report = WorldReport {
         horizons_ms: frames.iter().map(|f| f.0).collect(),
@@ -71,6 +82,7 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
         average: vec![vec![0.0; frames.len()]; rows.len()],
         windows: 0,
         skipped: Vec::new(),
+        scored: layout,
     };
     for &action in actions {
         let ds = match test_set(data, action, Protocol::Standard, n_in, c.seq_len())? {
@@ -88,7 +100,7 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
                 None => return Err(EvalError::Nothing(format!("S{TEST_SUBJECT}/{action}_{sub} vanished"))),
             }
         }
-        let obs = |&(s, start): &(usize, usize), k: usize| world[s].world_frame(start + k);
+        let obs = |&(s, start): &(usize, usize), k: usize| pick(world[s].world_frame(start + k));
         let to_json = |f: &[Point]| f.iter().flat_map(|p| p.map(Some)).collect::<Vec<_>>();
         let world_req = || ForecastRequest {
             sequences: Some(ds.windows.iter().map(|w| (0..n_in).map(|k| to_json(&obs(w, k))).collect()).collect()),
@@ -100,7 +112,12 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
                 ds.windows
                     .iter()
                     .map(|&(s, start)| {
-                        (0..n_in).map(|k| world[s].sequence.frame(start + k).iter().map(|v| Some(*v as f64)).collect()).collect()
+                        (0..n_in)
+                            .map(|k| {
+                                let f = world[s].sequence.frame(start + k);
+                                joints.iter().flat_map(|&j| f[3 * j..3 * j + 3].iter().map(|v| Some(*v as f64))).collect()
+                            })
+                            .collect()
                     })
                     .collect(),
             ),
@@ -132,7 +149,7 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
             let prev = obs(w, n_in - 2);
             for (h, &(_, fut)) in frames.iter().enumerate() {
                 let truth_index = start + n_in + fut;
-                let truth = world[s].world_frame(truth_index);
+                let truth = pick(world[s].world_frame(truth_index));
                 let ours = points(&constant_seqs[wi][fut]);
                 let placed: Vec<Point> =
                     points(&canon_seqs[wi][fut]).iter().map(|p| world[s].placements[truth_index].to_world(*p)).collect();
@@ -150,7 +167,7 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
                 sums[4][h] += mpjpe(&velocity, &truth);
                 sums[6][h] += norm(sub(root_at(&constant_roots, wi, fut), root_true));
                 sums[7][h] += norm(sub(last[0], root_true));
-                debug_assert_eq!(truth.len(), JOINTS);
+                debug_assert_eq!(truth.len(), joints.len());
             }
         }
         let n = ds.windows.len() as f64;
@@ -187,6 +204,10 @@ impl WorldReport {
         let mut s = super::compare::render_table(&header, &rows, 1, markdown);
         if !self.skipped.is_empty() {
             super::compare::note_under_table(&mut s, markdown, &format!("Skipped (incomplete data): {}.", self.skipped.join(", ")));
+        }
+        if self.scored != Layout::Joints32 {
+            let note = format!("MPJPE over the {} joints of {}.", self.scored.joints().len(), self.scored.name());
+            super::compare::note_under_table(&mut s, markdown, &note);
         }
         s
     }

@@ -128,15 +128,27 @@ if ensure_websockets_venv; then
   drive --name drop-30fps drop examples/requests/world-30fps.json || fail "a dropped 30 fps world-frame request was not forecast"
   drive --name file-live file "$out/walking-0-live.json" || fail "a 35-frame file was not played and forecast live"
   drive --name file-live-stream --transport stream file "$out/walking-0-live.json" || fail "a 35-frame file was not forecast live through /v1/stream"
+  # The page's input smoothing reaches the server in requests and stream configs: a value it
+  # takes (40 ms) forecasts through both transports, one it refuses (600 ms: above 500) is its
+  # `bad_smoothing`, said once while the frames play.
+  drive --name smoothing-live --query smoothing=40 file "$out/walking-0-live.json" \
+    || fail "a 35-frame file with 40 ms smoothing was not forecast live"
+  drive --name smoothing-live-stream --query smoothing=40 --transport stream file "$out/walking-0-live.json" \
+    || fail "a 35-frame file with 40 ms smoothing was not forecast live through /v1/stream"
+  drive --name smoothing-refused --query smoothing=600 --expect refusal:bad_smoothing --timeout-s 30 file "$out/walking-0-live.json" \
+    || fail "the page's out-of-range smoothing was not sent to the server and refused once"
+  drive --name smoothing-refused-stream --query smoothing=600 --transport stream --expect refusal:bad_smoothing --timeout-s 30 file "$out/walking-0-live.json" \
+    || fail "the page's out-of-range smoothing was not sent in the stream config and refused once"
   # H36M-17 frames need the H36M-17 model: the page must play them and say so once.
   drive --name drop-estimator --transport stream --expect refusal:layout_needs_model --timeout-s 30 drop "$fixture" \
     || fail "the pose-estimator file was not played with its refusal named once"
-  # A robot (examples/stream_client.py, 6 s of frames at 25 fps in real time) streams as
-  # robot-1; the page, opened first, waits for the session to be listed and watches it.
+  # A robot (examples/stream_client.py, 6 s of frames at 25 fps in real time, completed to 32
+  # joints for this server's one model) streams as robot-1; the page, opened first, waits for
+  # the session to be listed and watches it.
   drive --name watch --timeout-s 60 watch robot-1 >"$out/watch.out" 2>&1 &
   watcher=$!
   sleep 2
-  "$py" examples/stream_client.py --url "ws://$addr/v1/stream" --fixture "$fixture" --frames 150 --name robot-1 \
+  "$py" examples/stream_client.py --url "ws://$addr/v1/stream" --fixture "$fixture" --frames 150 --layout h36m-32 --name robot-1 \
     >"$out/robot.out" 2>&1 || fail "the robot's stream failed: $(tail -n 2 "$out/robot.out")"
   wait "$watcher" || fail "the watched session's frames and forecasts were not drawn: $(cat "$out/watch.out")"
   cat "$out/watch.out"
