@@ -99,3 +99,88 @@ fn bad_actions_windows_and_data_fail_with_a_message() {
     }
     assert!(!out_png.exists(), "nothing written on failure");
 }
+
+const SHIPPED_H36M17: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/tim-h36m17-10-25.safetensors");
+
+/// An H36M-17 model is drawn on its own 17 joints: its forecast is the model's (what a
+/// root-frame `POST /predict` of the window's 17 joints answers), every panel shows both
+/// colours, and a model of another dataset's skeleton is a clear error, with nothing written.
+#[test]
+fn renders_the_h36m17_model_on_its_joints_and_refuses_a_cmu_model() {
+    use posecast::backend::Backend;
+    use posecast::data::skeleton::H36M17_JOINTS;
+    use posecast::forecast::{forecast, parse_request};
+    use posecast::{CpuBackend, ModelWeights};
+
+    let Some(sh) = common::shared() else { return };
+    let data = sh.join("data/h36m");
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("walking-17.png");
+    let out = bin()
+        .args(["render", "--action", "walking", "--window", "2", "--weights", SHIPPED_H36M17])
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let clip = forecast_clip(SHIPPED_H36M17.as_ref(), &data, "walking", 2).unwrap();
+    assert_eq!(clip.joints, H36M17_JOINTS);
+    let img = image::open(&png).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), strip_size(&clip));
+    for row in 0..2 {
+        for col in 0..7 {
+            let (x0, y0, w, h) = strip_panel(row, col);
+            let count = |c: plotters::style::RGBColor| {
+                (y0..y0 + h)
+                    .flat_map(|y| (x0..x0 + w).map(move |x| (x, y)))
+                    .filter(|&(x, y)| img.get_pixel(x, y).0 == [c.0, c.1, c.2])
+                    .count()
+            };
+            assert!(
+                count(TRUTH) > 100 && count(FORECAST) > 30,
+                "panel {row},{col}: {} truth, {} forecast pixels",
+                count(TRUTH),
+                count(FORECAST)
+            );
+        }
+    }
+    // The same window's 17 joints through the request path: the same forecast.
+    let model = CpuBackend::new(&ModelWeights::load(SHIPPED_H36M17.as_ref()).unwrap());
+    let frames: Vec<Vec<f64>> = clip.truth[..clip.input_n]
+        .iter()
+        .map(|p| H36M17_JOINTS.iter().flat_map(|&j| (0..3).map(move |a| p[3 * j + a] as f64)).collect())
+        .collect();
+    let body = serde_json::json!({ "frames": frames }).to_string();
+    let answer = forecast(&model, &parse_request(body.as_bytes(), model.config(), 1).unwrap()).unwrap();
+    let answered = answer.frames.unwrap();
+    assert_eq!(answered.len(), clip.forecast.len());
+    let mut worst = 0f32;
+    for (a, f) in answered.iter().zip(&clip.forecast) {
+        for (i, &j) in H36M17_JOINTS.iter().enumerate() {
+            for k in 0..3 {
+                worst = worst.max((a[3 * i + k] - f[3 * j + k]).abs());
+            }
+        }
+    }
+    assert!(worst < 0.05, "the strip's forecast is {worst} mm from POST /predict's");
+
+    // A CMU model: named, refused, nothing drawn.
+    let cmu = dir.path().join("cmu.safetensors");
+    let made = bin().args(["random-weights", "--dataset", "cmu", "--out"]).arg(&cmu).output().unwrap();
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let cmu_png = dir.path().join("cmu.png");
+    let out = bin()
+        .args(["render", "--action", "walking", "--weights"])
+        .arg(&cmu)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&cmu_png)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("render draws Human3.6M models") && !err.contains("panicked"), "{err}");
+    assert!(!cmu_png.exists());
+}

@@ -15,7 +15,7 @@ use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 
 use super::{Clip, RenderError, STRIP_MS};
-use crate::data::skeleton::{FULL_DIM, JOINTS, PARENT};
+use crate::data::skeleton::{DUPLICATED_FROM, DUPLICATE_JOINTS, FULL_DIM, PARENT};
 
 /// DejaVu Sans cut to ASCII, as `posecast plot-log` uses it.
 const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans-subset.ttf");
@@ -69,10 +69,28 @@ fn joint(pose: &[f32; FULL_DIM], j: usize) -> [f32; 3] {
     [pose[3 * j], pose[3 * j + 1], pose[3 * j + 2]]
 }
 
-/// The bones: (parent, child) for every joint with a parent, leaving out the zero-length ones
-/// (duplicated joints sit on their parents).
-fn bones() -> impl Iterator<Item = (usize, usize)> {
-    (1..JOINTS).filter(|&j| PARENT[j] >= 0).map(|j| (PARENT[j] as usize, j))
+/// The bones among `joints` (32-joint indices): each joint but the root joined to its nearest
+/// ancestor among them, which for all 32 is its parent. For the 17 of H36M-17 an ancestor that
+/// is not drawn but duplicates a drawn joint stands for it (the shoulders hang from joints 16
+/// and 24, which sit on the thorax, 13), so the shoulders join the thorax, not the spine.
+/// Zero-length bones are skipped when drawn (duplicated joints sit on their sources).
+fn bones(joints: &[usize]) -> impl Iterator<Item = (usize, usize)> + '_ {
+    let drawn = move |a: usize| {
+        if joints.contains(&a) {
+            return Some(a);
+        }
+        DUPLICATE_JOINTS.iter().position(|&d| d == a).map(|i| DUPLICATED_FROM[i]).filter(|s| joints.contains(s))
+    };
+    joints.iter().filter_map(move |&j| {
+        let mut a = *PARENT.get(j)?;
+        while a >= 0 {
+            if let Some(d) = drawn(a as usize) {
+                return Some((d, j));
+            }
+            a = PARENT[a as usize];
+        }
+        None
+    })
 }
 
 fn project(panel: Panel, view: View, p: [f32; 3]) -> (i32, i32) {
@@ -87,9 +105,10 @@ fn skeleton<DB: DrawingBackend>(
     panel: Panel,
     view: View,
     pose: &[f32; FULL_DIM],
+    joints: &[usize],
     style: ShapeStyle,
 ) -> Result<(), String> {
-    for (a, b) in bones() {
+    for (a, b) in bones(joints) {
         let (pa, pb) = (joint(pose, a), joint(pose, b));
         if pa == pb {
             continue;
@@ -107,15 +126,16 @@ fn panel<DB: DrawingBackend>(
     view: View,
     truth: &[f32; FULL_DIM],
     forecast: Option<&[f32; FULL_DIM]>,
+    joints: &[usize],
     label: &str,
 ) -> Result<(), String> {
-    let floor = (0..JOINTS).map(|j| truth[3 * j + 1]).fold(f32::INFINITY, f32::min);
+    let floor = joints.iter().map(|&j| truth[3 * j + 1]).fold(f32::INFINITY, f32::min);
     let (_, gy) = project(at, view, [0.0, floor, 0.0]);
     let ground = PathElement::new(vec![(at.x + 8, gy + 3), (at.x + at.w - 8, gy + 3)], GROUND.stroke_width(2));
     area.draw(&ground).map_err(|e| e.to_string())?;
-    skeleton(area, at, view, truth, TRUTH.stroke_width(6))?;
+    skeleton(area, at, view, truth, joints, TRUTH.stroke_width(6))?;
     if let Some(f) = forecast {
-        skeleton(area, at, view, f, FORECAST.stroke_width(2))?;
+        skeleton(area, at, view, f, joints, FORECAST.stroke_width(2))?;
     }
     let style = (FAMILY, 13).into_font().color(&TEXT);
     area.draw_text(label, &style, (at.x + 6, at.y + 4)).map_err(|e| e.to_string())?;
@@ -169,7 +189,7 @@ pub fn strip(clip: &Clip) -> Result<RgbImage, String> {
                 let Some((truth, forecast)) = clip.at_ms(ms) else { continue };
                 let (x, y, pw, ph) = strip_panel(r, c);
                 let at = Panel { x: x as i32, y: y as i32, w: pw as i32, h: ph as i32 };
-                panel(&root, at, view, truth, Some(forecast), view.name())?;
+                panel(&root, at, view, truth, Some(forecast), clip.joints, view.name())?;
             }
         }
         let y = (HEADER_H + 2 * PANEL_H) as i32 + 14;
@@ -222,7 +242,7 @@ pub fn animation(clip: &Clip) -> Result<Vec<RgbImage>, String> {
             root.draw_text(&caption, &(FAMILY, 16).into_font().color(&TEXT), (6, 22)).map_err(|e| e.to_string())?;
             for (c, view) in [View::Front, View::Side].into_iter().enumerate() {
                 let at = Panel { x: (c as u32 * GIF_PANEL_W) as i32, y: GIF_HEADER_H as i32, w: GIF_PANEL_W as i32, h: GIF_PANEL_H as i32 };
-                panel(&root, at, view, truth, forecast, view.name())?;
+                panel(&root, at, view, truth, forecast, clip.joints, view.name())?;
             }
             root.present().map_err(|e| e.to_string())?;
         }
@@ -252,7 +272,7 @@ pub fn write_gif(clip: &Clip, path: &Path) -> Result<(), RenderError> {
 mod tests {
     use super::*;
     use crate::data::fk::forward_kinematics;
-    use crate::data::skeleton::EXPMAP_VALUES;
+    use crate::data::skeleton::{EXPMAP_VALUES, H36M, H36M17, JOINTS};
 
     /// A clip of a swinging pose: truth frames bend the right knee a little more each frame.
     fn clip(forecast_offset_mm: f32) -> Clip {
@@ -279,7 +299,20 @@ mod tests {
                 f
             })
             .collect();
-        Clip { title: "test clip".into(), model: "m".into(), input_n: 10, frame_ms: 40, truth, forecast }
+        Clip { title: "test clip".into(), model: "m".into(), input_n: 10, frame_ms: 40, joints: H36M.scored, truth, forecast }
+    }
+
+    #[test]
+    fn bones_join_each_drawn_joint_to_its_nearest_drawn_ancestor() {
+        let all: Vec<_> = bones(H36M.scored).collect();
+        let parents: Vec<_> = (0..JOINTS).filter(|&j| PARENT[j] >= 0).map(|j| (PARENT[j] as usize, j)).collect();
+        assert_eq!(all, parents);
+        let h17: Vec<_> = bones(H36M17.scored).collect();
+        let legs = [(0, 1), (1, 2), (2, 3), (0, 6), (6, 7), (7, 8)];
+        let spine = [(0, 12), (12, 13), (13, 14), (14, 15)];
+        // The shoulders from the thorax (13), through the joints that duplicate it.
+        let arms = [(13, 17), (17, 18), (18, 19), (13, 25), (25, 26), (26, 27)];
+        assert_eq!(h17, [&legs[..], &spine, &arms].concat());
     }
 
     fn count_in(img: &RgbImage, (x0, y0, w, h): (u32, u32, u32, u32), c: RGBColor) -> usize {

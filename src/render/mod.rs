@@ -2,7 +2,9 @@
 //!
 //! - [`Clip`]: one window as 32-joint poses (the observed frames and the truth that followed
 //!   them) and the model's forecast of it, built by [`forecast_clip`] from the same standard
-//!   test windows `posecast eval` scores ([`test_windows`]).
+//!   test windows `posecast eval` scores ([`test_windows`]). Any Human3.6M model: its
+//!   skeleton says which of the 32 joints it predicts, and the clip draws only the joints its
+//!   frames hold (all 32, or the 17 of H36M-17); a CMU-Mocap model is an error.
 //! - [`draw`] (feature `render`): the strip (a row of poses at the paper's horizons, from the
 //!   front and from the side) as a PNG and the whole window as an animated GIF, drawn with
 //!   plotters into a buffer and encoded with `image`: no system font or image library.
@@ -18,7 +20,7 @@ use std::path::Path;
 use crate::backend::Backend;
 use crate::data::h36m::{parse_actions, DataError, Dataset};
 use crate::data::protocol::{test_set, Protocol, TestSet};
-use crate::data::skeleton::{DUPLICATED_FROM, DUPLICATE_JOINTS, FULL_DIM, PREDICTED_JOINTS};
+use crate::data::skeleton::FULL_DIM;
 
 /// The strip's columns: ms after the last observed frame (0 is that frame).
 pub const STRIP_MS: [u32; 7] = [0, 80, 160, 320, 400, 560, 1000];
@@ -35,6 +37,8 @@ pub enum RenderError {
     NoWindow { action: String, index: usize, count: usize },
     #[error("loading {path}: {why}")]
     Weights { path: String, why: String },
+    #[error("model `{model}` forecasts the {dataset} skeleton `{skeleton}`: render draws Human3.6M models on Human3.6M windows")]
+    Skeleton { model: String, dataset: &'static str, skeleton: &'static str },
     #[error("the model failed: {0}")]
     Backend(#[from] crate::backend::BackendError),
     #[error("drawing {path}: {why}")]
@@ -98,6 +102,10 @@ pub struct Clip {
     pub model: String,
     pub input_n: usize,
     pub frame_ms: u32,
+    /// The joints drawn, as 32-joint indices: those of the model's frames (all 32 for a
+    /// 22-joint model, the 17 of H36M-17 for an H36M-17 one), so that no joint the model does
+    /// not give is drawn where the last observed frame left it.
+    pub joints: &'static [usize],
     /// The observed frames, then the truth that followed (`input_n + forecast.len()` poses).
     pub truth: Vec<[f32; FULL_DIM]>,
     /// The forecast frames (the first is one frame after the last observed one).
@@ -120,14 +128,20 @@ impl Clip {
 
 /// Forecast `window` (its first `input_n` poses) with `model`: full poses, each built from the
 /// last observed pose (its fixed joints) with the predicted joints written in and the
-/// duplicated joints copied from their sources, as the evaluation assembles them.
+/// duplicated joints copied from their sources, as the evaluation assembles them. The model's
+/// skeleton says which joints it predicts (22 or, for H36M-17, 14 of the 32); a model of
+/// another dataset's skeleton is an error.
 pub fn forecast_window(model: &dyn Backend, observed: &[[f32; FULL_DIM]]) -> Result<Vec<[f32; FULL_DIM]>, RenderError> {
     let c = model.config();
+    let s = c.skeleton;
+    if !s.is_h36m() || s.full_dim() != FULL_DIM || c.nodes != s.model_dim() {
+        return Err(RenderError::Skeleton { model: c.name.clone(), dataset: s.dataset, skeleton: s.name });
+    }
     let (nodes, n_in, t) = (c.nodes, c.input_n, c.seq_len());
     let observed = &observed[observed.len().saturating_sub(n_in)..];
     let mut input = vec![0f32; nodes * n_in];
     for (f, pose) in observed.iter().enumerate() {
-        for (n, &j) in PREDICTED_JOINTS.iter().enumerate() {
+        for (n, &j) in s.predicted.iter().enumerate() {
             for a in 0..3 {
                 input[(3 * n + a) * n_in + f] = pose[3 * j + a];
             }
@@ -138,12 +152,12 @@ pub fn forecast_window(model: &dyn Backend, observed: &[[f32; FULL_DIM]]) -> Res
     Ok((n_in..t)
         .map(|frame| {
             let mut pose = last;
-            for (n, &j) in PREDICTED_JOINTS.iter().enumerate() {
+            for (n, &j) in s.predicted.iter().enumerate() {
                 for a in 0..3 {
                     pose[3 * j + a] = out[(3 * n + a) * t + frame];
                 }
             }
-            for (&dst, &src) in DUPLICATE_JOINTS.iter().zip(&DUPLICATED_FROM) {
+            for &(dst, src) in s.duplicates {
                 for a in 0..3 {
                     pose[3 * dst + a] = pose[3 * src + a];
                 }
@@ -177,6 +191,7 @@ pub fn forecast_clip(weights: &Path, data: &Path, action: &str, index: usize) ->
         model: c.name.clone(),
         input_n: c.input_n,
         frame_ms: c.frame_ms(),
+        joints: c.skeleton.scored,
         truth: window.poses,
         forecast,
     })
