@@ -110,6 +110,30 @@ container_log=$(docker logs "$CONTAINER" 2>&1)
 grep -q "learned root forecast loaded" <<<"$container_log" || fail "the container did not load the learned root forecast"
 say "ok: a world-frame request in the container = on the host (the learned root forecast in the image)"
 
+# The image's default models: the shipped 22-joint and H36M-17 ones, so pose-estimator frames
+# (the README's MHFormer example, 17 joints, metres, 30 fps) are answered as on the host.
+models=$(curl -s "$url/v1/models")
+python3 - "$models" <<'EOF' || fail "the container does not serve both shipped models: $models"
+import json, sys
+names = [m["name"] for m in json.loads(sys.argv[1])["models"]]
+assert names == ["tim-h36m-10-25", "tim-h36m17-10-25"], names
+EOF
+estimator="$REPO/examples/requests/mhformer-h36m17-30fps.json"
+(cd "$REPO" && "$BINARY" predict --weights weights/tim-h36m17-10-25.safetensors --backend cpu --input "$estimator") >"$WORK/host-17.json"
+code=$(curl -s -o "$WORK/container-17.json" -w '%{http_code}' -H 'content-type: application/json' --data-binary @"$estimator" "$url/predict")
+[ "$code" = 200 ] || fail "POST /predict (H36M-17): $code $(cat "$WORK/container-17.json")"
+python3 - "$WORK/host-17.json" "$WORK/container-17.json" <<'EOF' || fail "the container's H36M-17 forecast differs from the host's"
+import json, sys
+a, b = (json.load(open(p)) for p in sys.argv[1:3])
+assert a["model"] == b["model"] == "tim-h36m17-10-25", (a["model"], b["model"])
+assert len(a["frames"]) == len(b["frames"]) > 0 and all(len(f) == 51 for f in b["frames"]), "shapes"
+keys = [k for k in ("frames", "root") if k in a]
+diff = max(abs(x - y) for key in keys for ra, rb in zip(a[key], b[key]) for x, y in zip(ra, rb))
+print(f"H36M-17: max |container - host| = {diff:.2e} over {' and '.join(keys)}", file=sys.stderr)
+assert diff <= 1e-5, diff
+EOF
+say "ok: the image serves both shipped models; an H36M-17 request in the container = on the host"
+
 # --- docker stop during a burst: exit 0, every accepted request answered ---------------------
 # 8 clients each send up to 400 requests; `docker stop` comes 1 s in. A request the server
 # accepted must get 200; one sent after it stopped listening is refused (curl exit 7) and was
