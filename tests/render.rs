@@ -4,6 +4,8 @@
 
 mod common;
 
+use std::ffi::OsStr;
+use std::path::Path;
 use std::process::Command;
 
 use posecast::render::draw::{strip_panel, strip_size, FORECAST, TRUTH};
@@ -15,27 +17,22 @@ fn bin() -> Command {
 
 const SHIPPED: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/tim-h36m-10-25.safetensors");
 
-#[test]
-fn renders_the_shipped_model_on_s5_walking() {
-    let Some(sh) = common::shared() else { return };
-    let data = sh.join("data/h36m");
-    let dir = tempfile::tempdir().unwrap();
-    let (png, gif) = (dir.path().join("walking.png"), dir.path().join("walking.gif"));
-    let out = bin()
-        .args(["render", "--action", "walking", "--window", "1", "--weights", SHIPPED])
+/// `posecast render --action ACTION --window N --weights W --data DATA --out PNG`, plus `more`.
+fn render(action: &str, window: &str, weights: &Path, data: &Path, png: &Path, more: &[&OsStr]) -> std::process::Output {
+    bin()
+        .args(["render", "--action", action, "--window", window, "--weights"])
+        .arg(weights)
         .arg("--data")
-        .arg(&data)
+        .arg(data)
         .arg("--out")
-        .arg(&png)
-        .arg("--gif")
-        .arg(&gif)
+        .arg(png)
+        .args(more)
         .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let img = image::open(&png).unwrap().to_rgb8();
-    let clip = forecast_clip(SHIPPED.as_ref(), &data, "walking", 1).unwrap();
-    assert_eq!(img.dimensions(), strip_size(&clip));
-    assert_eq!(img.width() / strip_panel(0, 1).0, 7, "seven horizons, 0 to 1000 ms");
+        .unwrap()
+}
+
+/// Every panel of a 7-horizon strip (two views) shows the truth and the forecast.
+fn assert_both_colours_in_every_panel(img: &image::RgbImage) {
     for row in 0..2 {
         for col in 0..7 {
             let (x0, y0, w, h) = strip_panel(row, col);
@@ -53,6 +50,21 @@ fn renders_the_shipped_model_on_s5_walking() {
             );
         }
     }
+}
+
+#[test]
+fn renders_the_shipped_model_on_s5_walking() {
+    let Some(sh) = common::shared() else { return };
+    let data = sh.join("data/h36m");
+    let dir = tempfile::tempdir().unwrap();
+    let (png, gif) = (dir.path().join("walking.png"), dir.path().join("walking.gif"));
+    let out = render("walking", "1", SHIPPED.as_ref(), &data, &png, &["--gif".as_ref(), gif.as_os_str()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let img = image::open(&png).unwrap().to_rgb8();
+    let clip = forecast_clip(SHIPPED.as_ref(), &data, "walking", 1).unwrap();
+    assert_eq!(img.dimensions(), strip_size(&clip));
+    assert_eq!(img.width() / strip_panel(0, 1).0, 7, "seven horizons, 0 to 1000 ms");
+    assert_both_colours_in_every_panel(&img);
     // The forecast is the model's: near the truth early, further from it by 1000 ms.
     let err = |k: usize| -> f32 {
         let (t, f) = (&clip.truth[clip.input_n + k], &clip.forecast[k]);
@@ -116,36 +128,13 @@ fn renders_the_h36m17_model_on_its_joints_and_refuses_a_cmu_model() {
     let data = sh.join("data/h36m");
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("walking-17.png");
-    let out = bin()
-        .args(["render", "--action", "walking", "--window", "2", "--weights", SHIPPED_H36M17])
-        .arg("--data")
-        .arg(&data)
-        .arg("--out")
-        .arg(&png)
-        .output()
-        .unwrap();
+    let out = render("walking", "2", SHIPPED_H36M17.as_ref(), &data, &png, &[]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let clip = forecast_clip(SHIPPED_H36M17.as_ref(), &data, "walking", 2).unwrap();
     assert_eq!(clip.joints, H36M17_JOINTS);
     let img = image::open(&png).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), strip_size(&clip));
-    for row in 0..2 {
-        for col in 0..7 {
-            let (x0, y0, w, h) = strip_panel(row, col);
-            let count = |c: plotters::style::RGBColor| {
-                (y0..y0 + h)
-                    .flat_map(|y| (x0..x0 + w).map(move |x| (x, y)))
-                    .filter(|&(x, y)| img.get_pixel(x, y).0 == [c.0, c.1, c.2])
-                    .count()
-            };
-            assert!(
-                count(TRUTH) > 100 && count(FORECAST) > 30,
-                "panel {row},{col}: {} truth, {} forecast pixels",
-                count(TRUTH),
-                count(FORECAST)
-            );
-        }
-    }
+    assert_both_colours_in_every_panel(&img);
     // The same window's 17 joints through the request path: the same forecast.
     let model = CpuBackend::new(&ModelWeights::load(SHIPPED_H36M17.as_ref()).unwrap());
     let frames: Vec<Vec<f64>> = clip.truth[..clip.input_n]
@@ -171,15 +160,7 @@ fn renders_the_h36m17_model_on_its_joints_and_refuses_a_cmu_model() {
     let made = bin().args(["random-weights", "--dataset", "cmu", "--out"]).arg(&cmu).output().unwrap();
     assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
     let cmu_png = dir.path().join("cmu.png");
-    let out = bin()
-        .args(["render", "--action", "walking", "--weights"])
-        .arg(&cmu)
-        .arg("--data")
-        .arg(&data)
-        .arg("--out")
-        .arg(&cmu_png)
-        .output()
-        .unwrap();
+    let out = render("walking", "0", &cmu, &data, &cmu_png, &[]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("render draws Human3.6M models") && !err.contains("panicked"), "{err}");
     assert!(!cmu_png.exists());

@@ -146,8 +146,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         return cmu(&args, model.as_ref());
     }
-    let scored: Option<Layout> =
-        args.layout.map(Layout::from).or((skeleton.full_layout == Layout::H36m17.name()).then_some(Layout::H36m17));
+    let scored: Option<Layout> = args.layout.map(Layout::from).or(Layout::by_name(skeleton.full_layout).filter(|l| *l == Layout::H36m17));
     let actions = posecast::data::h36m::parse_actions(&args.actions)?;
     if let Some(w) = &args.weights {
         warn_of_test_leaks(w, &args.data)?;

@@ -68,10 +68,9 @@ pub fn evaluate_world(model: &dyn Backend, data: &Path, actions: &[&str], root: 
     let frames = eval_frames(c.output_n, c.frame_ms());
     let root = root.filter(|r| r.fits_model(c));
     // The joints sent, forecast and scored: the model's full layout, as 32-joint indices.
-    let layout = if c.skeleton.full_layout == Layout::H36m17.name() { Layout::H36m17 } else { Layout::Joints32 };
-    if layout.skeleton().dataset != c.skeleton.dataset || !c.skeleton.is_h36m() {
+    let Some(layout) = Layout::by_name(c.skeleton.full_layout).filter(|_| c.skeleton.is_h36m()) else {
         return Err(EvalError::Skeleton(format!("model `{}`: the world-frame protocol scores Human3.6M models", c.name)));
-    }
+    };
     let joints = layout.joints();
     let pick = |f: Vec<Point>| -> Vec<Point> { joints.iter().map(|&j| f[j]).collect() };
     let rows: Vec<usize> = (0..METHODS.len()).filter(|i| root.is_some() || !LEARNED_ROWS.contains(i)).collect();

@@ -91,6 +91,11 @@ impl Layout {
         self.joints().iter().position(|&j| j == joint)
     }
 
+    /// The layout of this name (`h36m-17`, ..., a skeleton's `model_layout` or `full_layout`).
+    pub fn by_name(name: &str) -> Option<Layout> {
+        LAYOUTS.into_iter().find(|l| l.name() == name)
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Layout::H36m17 => "h36m-17",

@@ -15,7 +15,7 @@ use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 
 use super::{Clip, RenderError, STRIP_MS};
-use crate::data::skeleton::{DUPLICATED_FROM, DUPLICATE_JOINTS, FULL_DIM, PARENT};
+use crate::data::skeleton::{FULL_DIM, H36M, PARENT};
 
 /// DejaVu Sans cut to ASCII, as `posecast plot-log` uses it.
 const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans-subset.ttf");
@@ -79,7 +79,7 @@ fn bones(joints: &[usize]) -> impl Iterator<Item = (usize, usize)> + '_ {
         if joints.contains(&a) {
             return Some(a);
         }
-        DUPLICATE_JOINTS.iter().position(|&d| d == a).map(|i| DUPLICATED_FROM[i]).filter(|s| joints.contains(s))
+        H36M.duplicates.iter().find(|&&(d, _)| d == a).map(|&(_, s)| s).filter(|s| joints.contains(s))
     };
     joints.iter().filter_map(move |&j| {
         let mut a = *PARENT.get(j)?;
@@ -272,7 +272,7 @@ pub fn write_gif(clip: &Clip, path: &Path) -> Result<(), RenderError> {
 mod tests {
     use super::*;
     use crate::data::fk::forward_kinematics;
-    use crate::data::skeleton::{EXPMAP_VALUES, H36M, H36M17, JOINTS};
+    use crate::data::skeleton::{EXPMAP_VALUES, H36M17, JOINTS};
 
     /// A clip of a swinging pose: truth frames bend the right knee a little more each frame.
     fn clip(forecast_offset_mm: f32) -> Clip {
