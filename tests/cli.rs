@@ -324,6 +324,9 @@ fn fit_root_learns_a_steady_walk_and_writes_a_map_that_predict_takes() {
     assert!(at_1000(&learned) < 1.0, "{report}");
     assert!(at_1000(&held) > 70.0, "{report}");
     assert!(report["windows"]["train"].as_u64().unwrap() > 0 && report["windows"]["validation"].as_u64().unwrap() > 0);
+    // A steady turn does not jitter: the limit is the floor, and no test window is held.
+    assert_eq!(report["jitter_limit_deg"], serde_json::json!(posecast::pose::learned_root::JITTER_FLOOR_DEG), "{report}");
+    assert_eq!(report["test_windows_held"], 0, "{report}");
     // The file it wrote is a root forecast that predict takes.
     let world = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/requests/world-30fps.json"));
     let w = shipped_weights();

@@ -390,6 +390,52 @@ fn with_the_learned_root_forecast_the_root_follows_the_map_wherever_the_window_i
     }
 }
 
+/// Pose-estimator roots jitter in orientation, real ones do not: where the observed turn
+/// strays from a smooth path by more than the shipped map's limit, the learned forecast keeps
+/// the last orientation and forecasts the place from the places alone, and the body is placed
+/// so; the same walk without the jitter gets the whole map.
+#[test]
+fn with_the_learned_root_forecast_a_root_whose_turn_jitters_keeps_its_last_orientation() {
+    let Some(window) = s5_walking(241, 10) else { return };
+    let (m, root) = (model(), learned_root());
+    assert!(root.jitter_limit_deg > 0.5 && root.jitter_limit_deg < 3.0, "limit {} degrees", root.jitter_limit_deg);
+    let canonical = run(&m, json!({"frames": window})).frames.unwrap();
+    // +-5 degrees about the body's vertical reads about 0.68 x 5 = 3.4 degrees of jitter.
+    for jitter_deg in [5.0f64, 0.0] {
+        let observed: Vec<posecast::pose::canonical::RootPose> = (0..10)
+            .map(|k| {
+                let (q, translation) = walking_and_turning(40.0 * k as f64);
+                let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+                let turn = *Rotation3::from_scaled_axis(Vector3::new(0.0, (sign * jitter_deg).to_radians(), 0.0)).matrix();
+                posecast::pose::canonical::RootPose { rotation: q * turn, translation }
+            })
+            .collect();
+        assert_eq!(root.holds_turn(&observed), jitter_deg > 0.0);
+        let world: Frames = window.iter().zip(&observed).map(|(f, p)| rigid(f, &p.rotation, p.translation, 1.0)).collect();
+        let r = run_with_root(&m, json!({"frames": world, "coordinates": {"frame": "world"}}), &root);
+        // 32-joint frames are exact, so the fitted placements are `observed`.
+        let path = root.forecast(&observed).unwrap();
+        let got_root = r.root.as_ref().unwrap();
+        for (k, p) in path.iter().enumerate() {
+            let g = got_root[k];
+            assert!((Vector3::new(g[0] as f64, g[1] as f64, g[2] as f64) - p.translation).norm() < 0.05, "frame {k}");
+        }
+        let last = observed[9];
+        // The place still walks on: the person covered 0.36 m in the window.
+        let travel = (path[24].translation - last.translation).norm();
+        assert!(travel > 200.0, "{jitter_deg} degrees: the root moved {travel} mm in 1000 ms");
+        let turned = path.iter().any(|p| (p.rotation - last.rotation).abs().max() > 1e-9);
+        assert_eq!(turned, jitter_deg == 0.0, "{jitter_deg} degrees of jitter");
+        let want: Frames = canonical
+            .iter()
+            .zip(&path)
+            .map(|(f, p)| rigid(&f.iter().map(|v| *v as f64).collect::<Vec<_>>(), &p.rotation, p.translation, 1.0))
+            .collect();
+        let diff = max_diff(r.frames.as_ref().unwrap(), &want);
+        assert!(diff < 0.5, "{jitter_deg} degrees: {diff} mm from the canonical forecast placed on the path");
+    }
+}
+
 /// A server given the learned root forecast (`serve --root-forecast`) answers world-frame
 /// requests with it, as `forecast::prepare_with` does, and lists it in `/v1/models`; one without
 /// it uses constant velocity and says so; one told `held` keeps the root where it was.
@@ -410,7 +456,11 @@ async fn a_server_answers_world_frame_requests_with_its_root_forecast() {
         ..ServerOptions::default()
     };
     for (opts, want, listed) in [
-        (opts, run_with_root(&model(), body.clone(), &root), json!({"kind": "learned", "steps": 25, "fps": 25})),
+        (
+            opts,
+            run_with_root(&model(), body.clone(), &root),
+            json!({"kind": "learned", "steps": 25, "fps": 25, "jitter_limit_deg": root.jitter_limit_deg}),
+        ),
         (ServerOptions::default(), run(&model(), body.clone()), json!({"kind": "constant-velocity"})),
     ] {
         let server = TestServer::start(Box::new(model()), None, opts, true).await;

@@ -80,6 +80,10 @@ pub struct FixtureReport {
     pub methods: Vec<String>,
     /// Per method: MPJPE (mm, 17 joints) at 200 and 400 ms (the round trip: at 0 ms, twice).
     pub rows: Vec<Vec<f64>>,
+    /// With a learned root forecast: its jitter limit (degrees) and in how many windows it
+    /// holds the turn (their roots fitted from the unsmoothed frames, as a request without
+    /// `smoothing_ms`).
+    pub jitter_gate: Option<(f64, usize)>,
 }
 
 /// One fixture's frames (51 values each) from its JSON file.
@@ -215,7 +219,22 @@ pub fn evaluate_fixture(
     let n = seq.ends.len() as f64;
     methods.extend(BASELINES.iter().map(|m| m.to_string()));
     rows.extend(baselines.into_iter().map(|r| r.into_iter().map(|v| v / n).collect::<Vec<f64>>()));
-    Ok(FixtureReport { name: name.to_string(), frames: seq.world.len(), windows: seq.ends.len(), mm_per_unit, methods, rows })
+    let jitter_gate = root.map(|r| held_by_gate(r, &seq, n_in).map(|held| (r.jitter_limit_deg, held))).transpose()?;
+    Ok(FixtureReport { name: name.to_string(), frames: seq.world.len(), windows: seq.ends.len(), mm_per_unit, methods, rows, jitter_gate })
+}
+
+/// In how many of the windows (the last `n_in` frames' roots, fitted one by one) the learned
+/// forecast's jitter gate holds the turn.
+fn held_by_gate(root: &LearnedRoot, seq: &Sequence, n_in: usize) -> Result<usize> {
+    let mut held = 0;
+    for &e in &seq.ends {
+        let poses = seq.world[e + 1 - n_in..=e]
+            .iter()
+            .map(|f| fit_root(f, Layout::H36m17).map_err(|err| anyhow::anyhow!("{}: {err}", seq.name)))
+            .collect::<Result<Vec<RootPose>>>()?;
+        held += usize::from(root.holds_turn(&poses));
+    }
+    Ok(held)
 }
 
 /// What an H36M-17 row's name gets for input smoothed at `smoothing_ms` (the request's field).
@@ -369,6 +388,14 @@ impl FixtureReport {
             .zip(&self.rows)
             .map(|(m, v)| std::iter::once(m.to_string()).chain(v.iter().map(|x| super::compare::mm_cell(Some(*x)))).collect())
             .collect();
-        super::compare::render_table(&header, &rows, 1, markdown)
+        let mut out = super::compare::render_table(&header, &rows, 1, markdown);
+        if let Some((limit, held)) = self.jitter_gate {
+            let note = format!(
+                "The learned root forecast's jitter gate (limit {limit:.2} degrees) holds the turn in {held} of the {} windows (unsmoothed input); their place is forecast from the observed places alone.",
+                self.windows
+            );
+            super::compare::note_under_table(&mut out, markdown, &note);
+        }
+        out
     }
 }

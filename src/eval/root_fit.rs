@@ -1,7 +1,9 @@
 //! `posecast fit-root`: the learned root forecast ([`crate::pose::learned_root`]) fitted on the
 //! Human3.6M training subjects' real root motion (S1, S6-S9), its ridge penalty chosen on the
 //! validation subject (S11), and the chosen map scored on the test subject (S5) beside
-//! constant velocity (the fallback, [`crate::pose::root`]) and the root held still.
+//! constant velocity (the fallback, [`crate::pose::root`]) and the root held still; the map's
+//! turn jitter limit is its training windows' 99th percentile ([`LearnedRoot::fit`]), and the
+//! report gives the map without it too.
 //!
 //! Windows: every run of `OBSERVED + steps` consecutive 25 fps placements of every recording
 //! (integrated as [`crate::data::root_motion`] does), as the trainer takes every window. The
@@ -40,7 +42,12 @@ pub struct RootFitReport {
     /// Validation position error averaged over the horizons, for each of [`LAMBDAS`].
     pub validation_by_lambda: Vec<(f64, f64)>,
     pub lambda: f64,
-    /// On S5: the learned map, constant velocity, the root held.
+    /// The fitted map's turn jitter limit (degrees; the 99th percentile of the training
+    /// windows), and how many of the test windows are over it (their turn held).
+    pub jitter_limit_deg: f64,
+    pub test_windows_held: usize,
+    /// On S5: the learned map, the same without its jitter gate, constant velocity, the root
+    /// held.
     pub test: Vec<(String, RootErrors)>,
     #[serde(skip)]
     pub root: LearnedRoot,
@@ -127,6 +134,7 @@ pub fn fit_root(dir: &Path, steps: usize, fps: u32) -> Result<RootFitReport, Eva
     let held = |obs: &[RootPose]| vec![obs[OBSERVED - 1]; steps];
     let test_rows = vec![
         ("learned root forecast".to_string(), score(&test, &frames, &learned(&root))),
+        ("learned, no jitter gate".to_string(), score(&test, &frames, &learned(&root.without_gate()))),
         ("constant velocity (the fallback)".to_string(), score(&test, &frames, &constant)),
         ("root held".to_string(), score(&test, &frames, &held)),
     ];
@@ -135,6 +143,8 @@ pub fn fit_root(dir: &Path, steps: usize, fps: u32) -> Result<RootFitReport, Eva
         windows: WindowCounts { train: train.len(), validation: validation.len(), test: test.len() },
         validation_by_lambda,
         lambda: root.lambda,
+        jitter_limit_deg: root.jitter_limit_deg,
+        test_windows_held: test.iter().filter(|w| root.holds_turn(&w[..OBSERVED])).count(),
         test: test_rows,
         root,
     })
@@ -157,11 +167,16 @@ impl RootFitReport {
             &mut s,
             markdown,
             &format!(
-                "Fitted on {} windows of S1, S6-S9; penalty {} chosen on {} windows of S11 (mean position error over the horizons: {}).",
+                "Fitted on {} windows of S1, S6-S9; penalty {} chosen on {} windows of S11 (mean position error over the horizons: {}). \
+                 Turn jitter limit {:.2} degrees (the 99th percentile of the training windows): {} of the {} S5 windows ({:.1}%) are over it: their turn is held and their place forecast from the places alone.",
                 self.windows.train,
                 self.lambda,
                 self.windows.validation,
-                tried.join(", ")
+                tried.join(", "),
+                self.jitter_limit_deg,
+                self.test_windows_held,
+                self.windows.test,
+                100.0 * self.test_windows_held as f64 / self.windows.test as f64,
             ),
         );
         s

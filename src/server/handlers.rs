@@ -99,7 +99,10 @@ fn describe(st: &AppState, model: &Model) -> Value {
 fn root_forecast(st: &AppState, m: &ModelConfig) -> Value {
     let root = st.opts.root_forecast.as_ref();
     match root.learned_for(m) {
-        Some(r) => json!({ "kind": root.kind_for(m), "steps": r.steps, "fps": r.fps }),
+        Some(r) => json!({
+            "kind": root.kind_for(m), "steps": r.steps, "fps": r.fps,
+            "jitter_limit_deg": r.jitter_limit_deg.is_finite().then_some(r.jitter_limit_deg)
+        }),
         None => json!({ "kind": root.kind_for(m) }),
     }
 }

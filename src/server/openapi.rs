@@ -389,7 +389,8 @@ pub fn document(models: &[&ModelConfig], opts: &ServerOptions) -> Value {
                         "properties": {
                             "kind": { "type": "string", "enum": ["learned", "constant-velocity", "held"] },
                             "steps": { "type": "integer", "description": "Model frames the learned map forecasts." },
-                            "fps": { "type": "integer" }
+                            "fps": { "type": "integer" },
+                            "jitter_limit_deg": { "type": ["number", "null"], "description": "Windows whose observed root orientation jitters more than this (degrees, from a smooth path) keep the root held rather than forecast by the map; null: no limit." }
                         }
                     }
                 }
