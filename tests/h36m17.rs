@@ -448,3 +448,48 @@ fn eval_estimators_scores_an_h36m17_model_as_post_predict_answers_and_beside_the
     let e = evaluate_fixture(&[&m22], "walking", &points(&walking), true, None, &[40.0]).unwrap_err().to_string();
     assert!(e.contains("H36M-17"), "{e}");
 }
+
+/// `eval-estimators`' note under each fixture counts the windows whose turn the learned root
+/// forecast's jitter gate holds, unsmoothed and for each smoothing; each count is what the
+/// request path does with those windows (its learned path keeps the last orientation), on the
+/// real MHFormer output, whose fitted root orientation jitters.
+#[test]
+fn eval_estimators_counts_the_turns_the_jitter_gate_holds_as_the_request_path_holds_them() {
+    use posecast::eval::estimators::load_fixture;
+    use posecast::pose::learned_root::LearnedRoot;
+    use posecast::pose::root::RootForecast;
+    let Some(sh) = common::shared() else { return };
+    let root =
+        LearnedRoot::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/root/h36m-25fps.safetensors"))).unwrap();
+    let (frames, units) = load_fixture(&sh.join("fixtures/pose-estimators/mhformer_sample_video_3d.json")).unwrap();
+    assert_eq!(units, "m");
+    let m = model17();
+    let report = evaluate_fixture(&[&m], "mhformer", &frames, true, Some(&root), &[40.0]).unwrap();
+    let (limit, counts) = report.jitter_gate.clone().unwrap();
+    assert_eq!(limit, root.jitter_limit_deg);
+    assert_eq!(counts.iter().map(|c| c.0).collect::<Vec<_>>(), [0.0, 40.0]);
+    // The fixture in posecast's axes (y up: x, -y, -z) and mm, as the report takes it.
+    let world: Frames = frames.iter().map(|f| f.iter().flat_map(|p| [p[0] * 1000.0, -p[1] * 1000.0, -p[2] * 1000.0]).collect()).collect();
+    let learned = RootForecast::Learned(root.clone());
+    for (smoothing_ms, counted) in counts {
+        let context = (posecast::pose::smooth::reach_ms(smoothing_ms) / 40.0).ceil() as usize;
+        let mut held = 0;
+        for e in 9..9 + report.windows {
+            let mut req = json!({
+                "frames": world[(e - 9).saturating_sub(context)..=e],
+                "layout": "h36m-17", "coordinates": {"frame": "world", "units": "mm", "up": "+y"}, "fps": 25,
+            });
+            if smoothing_ms > 0.0 {
+                req["smoothing_ms"] = smoothing_ms.into();
+            }
+            let req = posecast::forecast::read_json(req.to_string().as_bytes()).unwrap();
+            let p = posecast::forecast::prepare_with(req, m.config(), 8, &learned).unwrap();
+            let w = p.sequences[0].restore.as_ref().and_then(|r| r.world.as_ref()).unwrap();
+            held += usize::from(w.learned.as_ref().unwrap().iter().all(|q| q.rotation == w.last.rotation));
+        }
+        assert_eq!(held, counted, "smoothing {smoothing_ms} ms: the request path holds {held} turns, the note says {counted}");
+        if smoothing_ms == 0.0 {
+            assert!(2 * held > report.windows, "MHFormer's unsmoothed turn jitters: {held} of {} held", report.windows);
+        }
+    }
+}
