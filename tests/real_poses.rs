@@ -347,22 +347,20 @@ fn run_with_root(m: &CpuBackend, req: Value, root: &posecast::pose::learned_root
     forecast(m, &p).unwrap()
 }
 
-#[test]
-fn with_the_learned_root_forecast_the_root_follows_the_map_wherever_the_window_is_placed() {
-    let Some(window) = s5_walking(241, 10) else { return };
-    let (m, root) = (model(), learned_root());
-    let canonical = run(&m, json!({"frames": window})).frames.unwrap();
-    let observed: Vec<posecast::pose::canonical::RootPose> = (0..10)
-        .map(|k| {
-            let (rotation, translation) = walking_and_turning(40.0 * k as f64);
-            posecast::pose::canonical::RootPose { rotation, translation }
-        })
-        .collect();
-    let world: Frames = window.iter().zip(&observed).map(|(f, p)| rigid(f, &p.rotation, p.translation, 1.0)).collect();
-    let r = run_with_root(&m, json!({"frames": world, "coordinates": {"frame": "world"}}), &root);
-    // The 32-joint window is exact, so the fitted placements are `observed`: the root and the
-    // body follow the map's forecast from them.
-    let path = root.forecast(&observed).unwrap();
+/// Send the S5 window placed at `observed` (exact: 32-joint frames fit their placements) as a
+/// world-frame request with the learned root forecast, check that the response's root and body
+/// follow the map's forecast from `observed` (the canonical forecast placed on that path), and
+/// return the response and the path.
+fn assert_placed_on_the_maps_path(
+    m: &CpuBackend,
+    root: &posecast::pose::learned_root::LearnedRoot,
+    window: &Frames,
+    canonical: &[Vec<f32>],
+    observed: &[posecast::pose::canonical::RootPose],
+) -> (ForecastResponse, Vec<posecast::pose::canonical::RootPose>) {
+    let world: Frames = window.iter().zip(observed).map(|(f, p)| rigid(f, &p.rotation, p.translation, 1.0)).collect();
+    let r = run_with_root(m, json!({"frames": world, "coordinates": {"frame": "world"}}), root);
+    let path = root.forecast(observed).unwrap();
     let got_root = r.root.as_ref().unwrap();
     for (k, p) in path.iter().enumerate() {
         let g = got_root[k];
@@ -374,7 +372,25 @@ fn with_the_learned_root_forecast_the_root_follows_the_map_wherever_the_window_i
         .map(|(f, p)| rigid(&f.iter().map(|v| *v as f64).collect::<Vec<_>>(), &p.rotation, p.translation, 1.0))
         .collect();
     let diff = max_diff(r.frames.as_ref().unwrap(), &want);
-    assert!(diff < 0.5, "{diff} mm");
+    assert!(diff < 0.5, "{diff} mm from the canonical forecast placed on the map's path");
+    (r, path)
+}
+
+#[test]
+fn with_the_learned_root_forecast_the_root_follows_the_map_wherever_the_window_is_placed() {
+    let Some(window) = s5_walking(241, 10) else { return };
+    let (m, root) = (model(), learned_root());
+    let canonical = run(&m, json!({"frames": window})).frames.unwrap();
+    let observed: Vec<posecast::pose::canonical::RootPose> = (0..10)
+        .map(|k| {
+            let (rotation, translation) = walking_and_turning(40.0 * k as f64);
+            posecast::pose::canonical::RootPose { rotation, translation }
+        })
+        .collect();
+    // The root and the body follow the map's forecast from the placements.
+    let (r, _) = assert_placed_on_the_maps_path(&m, &root, &window, &canonical, &observed);
+    let got_root = r.root.as_ref().unwrap();
+    let world: Frames = window.iter().zip(&observed).map(|(f, p)| rigid(f, &p.rotation, p.translation, 1.0)).collect();
     // Not the constant-velocity fallback: that one continues the walk exactly.
     let constant = run(&m, json!({"frames": world, "coordinates": {"frame": "world"}})).root.unwrap();
     let gap = (0..3).map(|a| (constant[24][a] - got_root[24][a]) as f64).map(|x| x * x).sum::<f64>().sqrt();
@@ -411,28 +427,13 @@ fn with_the_learned_root_forecast_a_root_whose_turn_jitters_keeps_its_last_orien
             })
             .collect();
         assert_eq!(root.holds_turn(&observed), jitter_deg > 0.0);
-        let world: Frames = window.iter().zip(&observed).map(|(f, p)| rigid(f, &p.rotation, p.translation, 1.0)).collect();
-        let r = run_with_root(&m, json!({"frames": world, "coordinates": {"frame": "world"}}), &root);
-        // 32-joint frames are exact, so the fitted placements are `observed`.
-        let path = root.forecast(&observed).unwrap();
-        let got_root = r.root.as_ref().unwrap();
-        for (k, p) in path.iter().enumerate() {
-            let g = got_root[k];
-            assert!((Vector3::new(g[0] as f64, g[1] as f64, g[2] as f64) - p.translation).norm() < 0.05, "frame {k}");
-        }
+        let (_, path) = assert_placed_on_the_maps_path(&m, &root, &window, &canonical, &observed);
         let last = observed[9];
         // The place still walks on: the person covered 0.36 m in the window.
         let travel = (path[24].translation - last.translation).norm();
         assert!(travel > 200.0, "{jitter_deg} degrees: the root moved {travel} mm in 1000 ms");
         let turned = path.iter().any(|p| (p.rotation - last.rotation).abs().max() > 1e-9);
         assert_eq!(turned, jitter_deg == 0.0, "{jitter_deg} degrees of jitter");
-        let want: Frames = canonical
-            .iter()
-            .zip(&path)
-            .map(|(f, p)| rigid(&f.iter().map(|v| *v as f64).collect::<Vec<_>>(), &p.rotation, p.translation, 1.0))
-            .collect();
-        let diff = max_diff(r.frames.as_ref().unwrap(), &want);
-        assert!(diff < 0.5, "{jitter_deg} degrees: {diff} mm from the canonical forecast placed on the path");
     }
 }
 
