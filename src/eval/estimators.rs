@@ -233,7 +233,7 @@ pub fn evaluate_fixture(
 /// forecast's jitter gate holds the turn, the frames first smoothed at `smoothing_ms` (0:
 /// none) with the history the request sends ([`rows_h36m17`]).
 fn held_by_gate(root: &LearnedRoot, seq: &Sequence, n_in: usize, smoothing_ms: f64) -> Result<usize> {
-    let context = if smoothing_ms > 0.0 { (smooth::reach_ms(smoothing_ms) / 40.0).ceil() as usize } else { 0 };
+    let context = context_frames(smoothing_ms);
     let mut held = 0;
     for &e in &seq.ends {
         let start = (e + 1 - n_in).saturating_sub(context);
@@ -258,15 +258,20 @@ pub fn smoothed_suffix(smoothing_ms: f64) -> String {
     format!("input smoothed (smoothing_ms {smoothing_ms})")
 }
 
+/// The frames sent before a window's `n_in` for input smoothed at `smoothing_ms` (0 for none):
+/// smoothing's fit reaches `smooth::reach_ms` back, so a caller that keeps its frames sends
+/// that much more history where the sequence has it.
+fn context_frames(smoothing_ms: f64) -> usize {
+    (smooth::reach_ms(smoothing_ms) / 40.0).ceil() as usize
+}
+
 /// An H36M-17 model's rows: every window as one world-frame request through the server's
 /// path, forecast three ways (root held, constant velocity, learned where it fits), with the
 /// request's `smoothing_ms` (0: none; else the window sent with the history the fit reaches).
 fn rows_h36m17(model: &dyn Backend, seq: &Sequence, root: Option<&LearnedRoot>, smoothing_ms: f64) -> Result<(Vec<String>, Vec<Vec<f64>>)> {
     let c = model.config();
     let n_in = c.input_n;
-    // Smoothing's fit reaches `smooth::reach_ms` back: send that much more history where the
-    // sequence has it, as a caller that keeps its frames would.
-    let context = (smooth::reach_ms(smoothing_ms) / 40.0).ceil() as usize;
+    let context = context_frames(smoothing_ms);
     let sequences: Vec<Vec<Vec<f64>>> = seq
         .ends
         .iter()

@@ -104,8 +104,12 @@ fn features(observed: &[RootPose]) -> Vec<f64> {
 /// `s` per axis reads about `s`). A steady turn, or one that speeds up or slows down evenly,
 /// reads 0; estimator jitter reads its size. `observed` must hold at least [`OBSERVED`].
 pub fn turn_jitter_deg(observed: &[RootPose]) -> f64 {
-    let window = &observed[observed.len() - OBSERVED..];
-    let last = window[OBSERVED - 1];
+    jitter_of(&features(observed))
+}
+
+/// [`turn_jitter_deg`] from a window's [`features`] (the earlier placements relative to the
+/// last, whose own relative placement is zero), so a forecast reads them once.
+fn jitter_of(features: &[f64]) -> f64 {
     // Orthogonal polynomials of degree 0, 1 and 2 over the frame numbers 0 ... OBSERVED - 1:
     // the residual is what is left after projecting onto each.
     let n = OBSERVED as f64;
@@ -114,9 +118,8 @@ pub fn turn_jitter_deg(observed: &[RootPose]) -> f64 {
     let mean_sq = p1.iter().map(|x| x * x).sum::<f64>() / n;
     let p2: Vec<f64> = p1.iter().map(|x| x * x - mean_sq).collect();
     let mut squares = 0.0;
-    let turns: Vec<[f64; 6]> = window.iter().map(|p| relative(&last, p)).collect();
     for axis in 3..6 {
-        let z: Vec<f64> = turns.iter().map(|t| t[axis]).collect();
+        let z: Vec<f64> = features.chunks(6).map(|t| t[axis]).chain(std::iter::once(0.0)).collect();
         let total = z.iter().sum::<f64>();
         let mut residual = z.iter().map(|v| v * v).sum::<f64>() - total * total / n;
         for p in [&p1, &p2] {
@@ -219,7 +222,7 @@ impl LearnedRoot {
         }
         let last = observed[observed.len() - 1];
         let x = features(observed);
-        if self.holds_turn(observed) {
+        if jitter_of(&x) > self.jitter_limit_deg {
             let out = apply(&self.place_weight, &places(&x));
             return Some(
                 out.chunks(3)
